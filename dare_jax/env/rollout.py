@@ -1,0 +1,78 @@
+"""Batched episodes: a loop over steps, ``vmap`` over episodes, any planner.
+
+The loop is a ``lax.while_loop`` that ends when every episode is done or the step cap
+is reached (a done episode idles at no cost to its result).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dare_jax.config import EnvConfig
+from dare_jax.env import env as E
+from dare_jax.planners.base import Planner
+
+
+@struct.dataclass
+class Trace:
+    """Per-step record of a rollout, leading axes [T, B]; row t is after step t + 1."""
+
+    node: jax.Array  # int32 robot's slot after the step
+    plan: jax.Array  # int32[plan_len] planned path chosen at the step
+    done: jax.Array  # bool
+    accepted: jax.Array  # bool the planner's action was an edge (or the episode was done)
+
+
+def reset_batch(keys, free, start, cfg: EnvConfig):
+    return jax.vmap(lambda k, f, s: E.reset(k, f, s, cfg))(keys, free, start)
+
+
+def _one_step(planner: Planner, cfg: EnvConfig, state, pstate):
+    target, pstate, plan = planner.act(pstate, state)
+    new, ok = E.step(state, target, cfg)
+    return new, pstate, Trace(node=new.node, plan=plan, done=new.done, accepted=ok | state.done)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record"))
+def rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array,
+            cfg: EnvConfig, n_steps: int, record: bool = False):
+    """Run ``planner`` on a batch of maps for at most ``n_steps`` steps.
+
+    ``keys`` int PRNG keys [B] (one per episode: env and planner keys are split from it).
+    Returns (final EnvState batch, Trace [n_steps, B] when ``record`` else None).
+    """
+    b = free.shape[0]
+    k_env, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
+    states = reset_batch(k_env, free, start, cfg)
+    pstates = jax.vmap(planner.init)(k_plan, states)
+    step = jax.vmap(functools.partial(_one_step, planner, cfg))
+
+    if record:
+        trace0 = Trace(node=jnp.zeros((n_steps, b), jnp.int32),
+                       plan=jnp.full((n_steps, b, planner.plan_len), -1, jnp.int32),
+                       done=jnp.ones((n_steps, b), jnp.bool_),
+                       accepted=jnp.ones((n_steps, b), jnp.bool_))
+    else:
+        trace0 = None
+
+    def cond(carry):
+        t, states, _, _ = carry
+        return (t < n_steps) & ~jnp.all(states.done)
+
+    def body(carry):
+        t, states, pstates, trace = carry
+        states, pstates, row = step(states, pstates)
+        if record:
+            trace = jax.tree_util.tree_map(lambda buf, x: buf.at[t].set(x), trace, row)
+        return t + 1, states, pstates, trace
+
+    t, states, _, trace = jax.lax.while_loop(cond, body, (jnp.int32(0), states, pstates, trace0))
+    if record:
+        # rows after the loop ended: episodes stayed where they were
+        last = jnp.where(jnp.arange(n_steps)[:, None] < t, trace.node, states.node[None, :])
+        trace = trace.replace(node=last)
+    return states, trace

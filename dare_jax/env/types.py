@@ -1,0 +1,21 @@
+"""Belief cell values and the environment state pytree."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+UNKNOWN = -1
+FREE = 0
+OCCUPIED = 1
+
+
+@struct.dataclass
+class Frontiers:
+    """Down-sampled frontier points, padded to ``cfg.max_frontiers``."""
+
+    cells: jax.Array  # int32[F, 2] (x, y); padding rows are 0
+    mask: jax.Array  # bool[F]
+    count: jax.Array  # int32 number of down-sampled points (may exceed F)
+    overflow: jax.Array  # bool: count > F, some points are not in `cells`

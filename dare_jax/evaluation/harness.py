@@ -1,0 +1,118 @@
+"""Evaluate planners on a map set, batched, and write results, table, chart and GIFs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from dare_jax.config import EnvConfig
+from dare_jax.env.rollout import rollout
+from dare_jax.errors import DareError
+from dare_jax.evaluation import report
+from dare_jax.maps.sources import resolve_maps
+from dare_jax.planners import get_planner
+
+PAPER_TABLE_I = {  # metres, mean and std over the paper's 100 test maps
+    "nearest": (652, 76), "utility": (585, 79), "nbvp": (645, 109), "tare": (558, 67),
+    "ariadne": (579, 82), "dare": (563, 71), "optimal": (499, 61),
+}
+
+
+def episode_keys(seed: int, n: int) -> jax.Array:
+    """One key per episode, the same for every planner (paired comparison)."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+
+
+def run_planner(planner, free, start, cfg: EnvConfig, seed: int, batch: int, record: bool = False,
+                progress: tqdm | None = None):
+    """All episodes of one planner in batches. Returns per-episode arrays (and traces)."""
+    n = free.shape[0]
+    keys = episode_keys(seed, n)
+    out = {"distance_m": [], "steps": [], "success": [], "refused": [], "overflow": []}
+    traces = []
+    for a in range(0, n, batch):
+        b = min(n, a + batch)
+        # pad the last chunk to the batch size so one compiled rollout serves all chunks
+        idx = np.minimum(np.arange(a, a + batch), b - 1) if n > batch else np.arange(a, b)
+        st, tr = rollout(planner, keys[idx], jnp.asarray(free[idx]), jnp.asarray(start[idx]), cfg,
+                         cfg.max_steps, record)
+        m = b - a
+        out["distance_m"].append(np.asarray(st.distance)[:m])
+        out["steps"].append(np.asarray(st.steps)[:m])
+        out["success"].append(np.asarray(st.done)[:m])
+        out["refused"].append(np.asarray(st.refused)[:m])
+        out["overflow"].append(np.asarray(st.overflow)[:m])
+        if record:
+            traces.append((np.asarray(tr.node)[:, :m], np.asarray(tr.plan)[:, :m]))
+        if progress is not None:
+            progress.update(m)
+    res = {k: np.concatenate(v) for k, v in out.items()}
+    return res, traces
+
+
+def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: int = 0,
+             limit: int | None = None, batch: int = 64, gif: bool = False, gif_limit: int | None = None,
+             versus: str | None = None, planner_options: dict | None = None) -> dict:
+    if not planners:
+        raise DareError("no planners given")
+    planner_objs = {p: get_planner(p, **(planner_options or {}).get(p, {})) for p in planners}
+    names, free, start = resolve_maps(maps, cfg, limit)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = {"planners": {}, "config": {
+        "env": cfg.to_dict(), "maps": maps, "n_maps": len(names), "seed": seed, "max_steps": cfg.max_steps,
+        "batch": batch, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+    }}
+    total = len(names) * len(planners)
+    with tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True) as bar:
+        for pname, planner in planner_objs.items():
+            bar.set_postfix_str(pname)
+            t0 = time.perf_counter()
+            res, traces = run_planner(planner, free, start, cfg, seed, min(batch, len(names)), gif, bar)
+            wall = time.perf_counter() - t0
+            if res["overflow"].any():
+                bad = [names[i] for i in np.nonzero(res["overflow"])[0][:5]]
+                raise DareError(f"{pname}: more frontier points than max_frontiers={cfg.max_frontiers} on "
+                                f"{', '.join(bad)}; rerun with a larger --max-frontiers")
+            d = res["distance_m"]
+            results["planners"][pname] = {
+                "mean_m": float(d.mean()), "std_m": float(d.std()),
+                "success_rate": float(res["success"].mean()),
+                "mean_steps": float(res["steps"].mean()),
+                "refused_actions": int(res["refused"].sum()),
+                "wall_s": round(wall, 2), "episodes_per_s": round(len(names) / wall, 3),
+                "paper_m": PAPER_TABLE_I.get(pname),
+                "episodes": [{"map": names[i], "distance_m": round(float(d[i]), 3), "steps": int(res["steps"][i]),
+                              "success": bool(res["success"][i])} for i in range(len(names))],
+            }
+            if gif:
+                _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit)
+    report.finish(results, out, versus=versus)
+    return results
+
+
+def _write_gifs(folder: Path, names, free, start, traces, cfg, gif_limit):
+    from dare_jax.graph import lattice
+    from dare_jax.viz import episode_frames, write_gif
+
+    nodes = np.concatenate([t[0] for t in traces], axis=1)
+    plans = np.concatenate([t[1] for t in traces], axis=1)
+    n = len(names) if gif_limit is None else min(gif_limit, len(names))
+    for i in range(n):
+        s0, _ = lattice.cell_to_node(jnp.asarray(start[i]), jnp.asarray(start[i]), cfg)
+        seq = np.concatenate([[int(s0)], nodes[:, i]])
+        moved = np.nonzero(np.diff(seq) != 0)[0]
+        t_end = int(moved[-1]) + 2 if len(moved) else 1
+        seq = seq[:t_end]
+        # frame t shows the robot at seq[t] and the plan it chose there (trace row t)
+        plan = np.concatenate([plans[: t_end - 1, i], np.full((1, plans.shape[2]), -1)], axis=0)
+        frames = episode_frames(free[i], start[i], seq, plan, cfg)
+        write_gif(folder / f"{Path(names[i]).stem}.gif", frames)

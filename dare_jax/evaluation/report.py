@@ -1,0 +1,92 @@
+"""Write results.json, table.md and a bar chart from evaluation results."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from dare_jax.evaluation.stats import gap, paired_comparison
+
+
+def _dist(results, name):
+    return np.array([e["distance_m"] for e in results["planners"][name]["episodes"]])
+
+
+def comparisons(results: dict, versus: str | None = None) -> tuple[str | None, dict]:
+    """Paired comparison of every planner against ``versus`` (default: TARE Local when present,
+    else the best planner other than the ground-truth one)."""
+    names = list(results["planners"])
+    if versus is None:
+        pool = [n for n in names if n != "optimal"]
+        if "tare" in pool:
+            versus = "tare"
+        elif pool:
+            versus = min(pool, key=lambda n: results["planners"][n]["mean_m"])
+    if versus not in results["planners"]:
+        return None, {}
+    ref = _dist(results, versus)
+    return versus, {n: paired_comparison(_dist(results, n), ref) for n in names if n != versus}
+
+
+def markdown_table(results: dict, versus: str | None = None) -> str:
+    p = results["planners"]
+    opt = p.get("optimal", {}).get("mean_m")
+    versus, comp = comparisons(results, versus)
+    cfg = results["config"]
+    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
+    head = "| planner | distance (m) | success | steps | gap to optimal | paper (m) |"
+    sep = "|---|---|---|---|---|---|"
+    if versus:
+        head += f" win rate vs {versus} | p (one-tailed, < {versus}) |"
+        sep += "---|---|"
+    lines += [head, sep]
+    for name, r in p.items():
+        g = f"{100 * gap(r['mean_m'], opt):+.1f}%" if opt else "n/a"
+        paper = f"{r['paper_m'][0]} ± {r['paper_m'][1]}" if r.get("paper_m") else "-"
+        row = (f"| {name} | {r['mean_m']:.1f} ± {r['std_m']:.1f} | {100 * r['success_rate']:.0f}% | "
+               f"{r['mean_steps']:.1f} | {g} | {paper} |")
+        if versus:
+            if name == versus:
+                row += " - | - |"
+            else:
+                c = comp[name]
+                pv = "n/a" if math.isnan(c["p_value"]) else f"{c['p_value']:.3g}"
+                row += f" {100 * c['win_rate']:.0f}% | {pv} |"
+        lines.append(row)
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = results["planners"]
+    names = list(p)
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
+    ax.bar(x - 0.2, [p[n]["mean_m"] for n in names], 0.4, yerr=[p[n]["std_m"] for n in names],
+           label="dare-jax", color="#3b6fb6", capsize=3)
+    paper = [p[n]["paper_m"][0] if p[n].get("paper_m") else np.nan for n in names]
+    perr = [p[n]["paper_m"][1] if p[n].get("paper_m") else np.nan for n in names]
+    ax.bar(x + 0.2, paper, 0.4, yerr=perr, label="paper Table I", color="#bbbbbb", capsize=3)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("travel distance to finish (m)")
+    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def finish(results: dict, out: Path, versus: str | None = None) -> None:
+    out = Path(out)
+    v, comp = comparisons(results, versus)
+    results["comparisons"] = {"versus": v, "planners": comp}
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "table.md").write_text(markdown_table(results, versus))
+    bar_chart(results, out / "distances.png")

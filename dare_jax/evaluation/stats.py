@@ -1,0 +1,33 @@
+"""Statistics of paired planner comparisons (the paper's DARE vs TARE Local test)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+
+def paired_comparison(a: np.ndarray, b: np.ndarray) -> dict:
+    """Planner A against planner B on the same maps (distances, lower is better).
+
+    ``win_rate``: fraction of maps where A is strictly shorter (ties count half);
+    ``p_value``: one-tailed paired t-test of H1 "A's mean distance < B's".
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
+        raise ValueError(f"paired comparison needs two equal non-empty 1-D arrays, got {a.shape} and {b.shape}")
+    wins = float(np.mean((a < b) + 0.5 * (a == b)))
+    if len(a) < 2 or np.allclose(a - b, (a - b)[0]):
+        p = float("nan") if np.allclose(a, b) else (0.0 if (a - b)[0] < 0 else 1.0)
+        t = float("nan")
+    else:
+        res = stats.ttest_rel(a, b, alternative="less")
+        t, p = float(res.statistic), float(res.pvalue)
+    return {"win_rate": wins, "t": t, "p_value": p, "mean_diff_m": float(np.mean(a - b)), "n": int(len(a))}
+
+
+def gap(mean: float, ref_mean: float) -> float:
+    """Relative gap of a mean distance to a reference planner's (0.128 = 12.8% longer)."""
+    return float(mean / ref_mean - 1.0) if ref_mean > 0 and math.isfinite(ref_mean) else float("nan")

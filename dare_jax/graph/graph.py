@@ -1,0 +1,135 @@
+"""Build the informative graph from a belief, every step, in fixed shapes.
+
+Holds, per lattice slot: validity, the K = 25 neighbour table with line-of-sight edge
+bits, utility, graph distance and predecessor from the robot's node, and the guidepost.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dare_jax.config import EnvConfig
+from dare_jax.env.frontiers import frontiers as find_frontiers
+from dare_jax.env.types import FREE, Frontiers
+from dare_jax.graph import lattice
+from dare_jax.graph.utility import observed_counts, utility as node_utility
+
+INF = jnp.float32(1e9)
+
+
+@struct.dataclass
+class Graph:
+    cells: jax.Array  # int32[N, 2] cell (x, y) of each lattice slot
+    valid: jax.Array  # bool[N] node exists (free in belief, connected to the robot)
+    edges: jax.Array  # bool[N, K] edge to neighbour slot k (self edge included)
+    utility: jax.Array  # int32[N]
+    dist: jax.Array  # float32[N] graph distance (m) from the robot's node; INF if unreachable
+    pred: jax.Array  # int32[N] predecessor on a shortest path from the robot (-1 at root/none)
+    guidepost: jax.Array  # bool[N]
+    robot: jax.Array  # int32 robot's node slot
+    frontiers: Frontiers
+
+
+def los_table(belief: jax.Array, cells: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """bool[N, K]: line of sight from each slot's cell to each lattice neighbour's cell.
+
+    Segments are gathered as flat cell offsets; a neighbour off the map gives garbage
+    that ``edge_table`` masks (both ends must be valid nodes), and padded segment cells
+    point at the node cell itself.
+    """
+    seg, seg_ok = lattice.edge_segments(cfg)
+    flat = np.where(seg_ok, seg[..., 1] * cfg.map_w + seg[..., 0], 0).astype(np.int32)
+    free = (belief == FREE).reshape(-1)
+    hw = free.shape[0]
+    node_flat = cells[:, 1] * cfg.map_w + cells[:, 0]
+    lengths = seg_ok.sum(-1)
+    cols, order = [], []
+    for length in np.unique(lengths):  # group neighbour slots by segment length
+        ks = np.nonzero(lengths == length)[0]
+        order.extend(ks.tolist())
+        if length == 0:
+            cols.append(jnp.ones((cells.shape[0], len(ks)), jnp.bool_))
+            continue
+        idx = node_flat[:, None, None] + jnp.asarray(flat[ks, :length])[None]
+        cols.append(jnp.all(free[jnp.clip(idx, 0, hw - 1)], axis=-1))
+    return jnp.concatenate(cols, axis=1)[:, np.argsort(order)]
+
+
+def edge_table(belief: jax.Array, cells: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Undirected edges: both ends valid and the line is clear in either direction.
+
+    (The authors set an edge when the node being updated sees its neighbour and never
+    re-test it; since line of sight only ever turns clear, "clear either way" is what
+    their graph converges to.)
+    """
+    nbr, inside = (jnp.asarray(a) for a in lattice.neighbour_table(cfg))
+    los = los_table(belief, cells, cfg)
+    kk = cfg.n_neighbours
+    rev = los[nbr, kk - 1 - jnp.arange(kk)[None, :]]
+    return inside & valid[:, None] & valid[nbr] & (los | rev)
+
+
+def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig):
+    """Bellman-Ford over the neighbour table: (dist float32[N], pred int32[N])."""
+    nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])
+    length = jnp.asarray(lattice.edge_lengths(cfg))
+    n = cfg.n_nodes
+    dist0 = jnp.full(n, INF).at[source].set(0.0)
+    pred0 = jnp.full(n, -1, jnp.int32)
+
+    def relax(carry):
+        dist, pred, _ = carry
+        cand = jnp.where(edges, dist[nbr] + length[None, :], INF)
+        k = jnp.argmin(cand, axis=1)
+        best = jnp.take_along_axis(cand, k[:, None], 1)[:, 0]
+        better = best < dist - 1e-4
+        return (jnp.where(better, best, dist), jnp.where(better, nbr[jnp.arange(n), k], pred),
+                better.any())
+
+    dist, pred, _ = jax.lax.while_loop(lambda c: c[2], relax, (dist0, pred0, jnp.bool_(True)))
+    return dist, pred
+
+
+def path_mask(pred: jax.Array, target: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """bool[N]: nodes on the predecessor chain from ``target`` back to the root (target < 0: none)."""
+    n = cfg.n_nodes
+
+    def body(carry):
+        node, mask = carry
+        mask = mask.at[node].set(True)
+        return pred[node], mask
+
+    _, mask = jax.lax.while_loop(lambda c: c[0] >= 0, body, (target, jnp.zeros(n, jnp.bool_)))
+    return mask
+
+
+def build_graph(belief: jax.Array, start: jax.Array, robot: jax.Array, visited: jax.Array,
+                cfg: EnvConfig) -> Graph:
+    """The informative graph of a belief with the robot at node slot ``robot``.
+
+    Nodes are the lattice slots whose cell is free in the belief. With the SPEC's sensor
+    every free belief cell lies on a clear ray from a pose the robot reached, so the free
+    belief is one 4-connected component holding the robot: "free and connected to the
+    robot" equals "free" (checked by ``tests/test_graph.py``), and no flood fill is run.
+    """
+    cells, inb = lattice.node_cells(start, cfg)
+    h, w = belief.shape
+    valid = inb & (belief[jnp.clip(cells[:, 1], 0, h - 1), jnp.clip(cells[:, 0], 0, w - 1)] == FREE)
+    edges = edge_table(belief, cells, valid, cfg)
+    fr = find_frontiers(belief, start, cfg)
+    util = node_utility(observed_counts(belief, fr, start, valid, cfg), visited, cfg)
+    dist, pred = shortest_paths(edges, robot, cfg)
+    target = nearest_with_utility(dist, util)
+    guide = path_mask(pred, target, cfg)
+    return Graph(cells=cells, valid=valid, edges=edges, utility=util, dist=dist, pred=pred,
+                 guidepost=guide, robot=robot.astype(jnp.int32), frontiers=fr)
+
+
+def nearest_with_utility(dist: jax.Array, util: jax.Array) -> jax.Array:
+    """Slot of the nearest reachable node with utility > 0, or -1 when there is none."""
+    d = jnp.where((util > 0) & (dist < INF), dist, INF)
+    k = jnp.argmin(d)
+    return jnp.where(d[k] < INF, k, -1).astype(jnp.int32)

@@ -1,0 +1,124 @@
+"""Node utility: observable frontier points per node (SPEC "Frontiers and utility").
+
+Work is per frontier point over a fixed stencil of nearby lattice nodes, never per node
+over the whole map. A point at cell p sees a node at cell q when |p - q| < utility range
+and the line from q to p (the authors check from the node) crosses no occupied and no
+unknown belief cell (its end cell, the frontier point, is not tested).
+
+The nodes within range of a point depend only on the point's position inside its
+lattice cell (``node_cells`` x ``node_cells`` possibilities), so for each of those
+sub-positions the in-range node offsets and their line-of-sight segments are tabulated
+once in NumPy; the kernel then does one gather per (point, node, segment cell).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dare_jax.config import EnvConfig
+from dare_jax.env.lines import line_cells
+from dare_jax.env.types import FREE, Frontiers
+
+
+@functools.lru_cache(maxsize=None)
+def stencil_tables(cfg: EnvConfig):
+    """Per sub-position s = ry * k + rx of a point inside its lattice cell:
+
+    - ``node_off int32[S, P, 2]``: lattice offsets (dj, di) from the point's cell
+      (floor((p - lattice origin) / k)) to the in-range nodes, padded to P;
+    - ``pair_ok bool[S, P]``: slot holds a real in-range node;
+    - ``seg int32[S, P, L, 2]``: cells tested, as offsets (dx, dy) from the node;
+    - ``seg_ok bool[S, P, L]``.
+    """
+    k, rng = cfg.node_cells, cfg.utility_cells
+    reach = rng // k + 2
+    per = []
+    for ry in range(k):
+        for rx in range(k):
+            pairs = []
+            for di in range(-reach, reach + 1):
+                for dj in range(-reach, reach + 1):
+                    # point at (rx, ry) from its cell's node; node at (dj, di) lattice steps
+                    dx = rx - dj * k  # point - node, cells
+                    dy = ry - di * k
+                    if dx * dx + dy * dy < rng * rng:
+                        pairs.append((dj, di, line_cells(0, 0, dx, dy)[:-1]))
+            per.append(pairs)
+    p_max = max(len(p) for p in per)
+    l_max = max(1, max(len(c) for p in per for _, _, c in p))
+    s = k * k
+    node_off = np.zeros((s, p_max, 2), np.int32)
+    pair_ok = np.zeros((s, p_max), bool)
+    seg = np.zeros((s, p_max, l_max, 2), np.int32)
+    seg_ok = np.zeros((s, p_max, l_max), bool)
+    for si, pairs in enumerate(per):
+        for pi, (dj, di, cells) in enumerate(pairs):
+            node_off[si, pi] = (dj, di)
+            pair_ok[si, pi] = True
+            if cells:
+                seg[si, pi, : len(cells)] = cells
+                seg_ok[si, pi, : len(cells)] = True
+    return node_off, pair_ok, seg, seg_ok
+
+
+def _flat_tables(cfg: EnvConfig, n_groups: int = 4):
+    """Stencil tables as flat cell offsets, pairs sorted by segment length and split into
+    groups whose padded length is the longest segment of the group (saves ~40% of the
+    gathers against one padding for all)."""
+    node_off, pair_ok, seg, seg_ok = stencil_tables(cfg)
+    s, p, l, _ = seg.shape
+    length = seg_ok.sum(-1)  # [S, P]
+    order = np.argsort(length + (~pair_ok) * 10_000, axis=1, kind="stable")
+    node_off = np.take_along_axis(node_off, order[..., None], 1)
+    pair_ok = np.take_along_axis(pair_ok, order, 1)
+    seg = np.take_along_axis(seg, order[..., None, None], 1)
+    seg_ok = np.take_along_axis(seg_ok, order[..., None], 1)
+    flat = np.where(seg_ok, seg[..., 1] * cfg.map_w + seg[..., 0], 0).astype(np.int32)
+    bounds = np.linspace(0, p, n_groups + 1).round().astype(int)
+    groups = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        lg = max(1, int(seg_ok[:, a:b].sum(-1).max()))
+        groups.append((a, b, flat[:, a:b, :lg]))
+    return node_off, pair_ok, groups
+
+
+def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
+                    cfg: EnvConfig) -> jax.Array:
+    """int32[N]: number of frontier points each valid node observes.
+
+    A segment lies in the bounding box of its two end cells, both in the map, so its
+    cells need no bounds test; padded segment cells point at the node cell itself (free
+    for a valid node), so the test is a plain "all free" over the gathered cells.
+    """
+    node_off, pair_ok, groups = _flat_tables(cfg)
+    k = cfg.node_cells
+    ox, oy = start[0] % k, start[1] % k
+    px = fr.cells[:, 0] - ox
+    py = fr.cells[:, 1] - oy
+    cj, rx = jnp.floor_divide(px, k), jnp.mod(px, k)
+    ci, ry = jnp.floor_divide(py, k), jnp.mod(py, k)
+    sub = ry * k + rx  # [F]
+    off = jnp.asarray(node_off)[sub]  # [F, P, 2]
+    nj = cj[:, None] + off[..., 0]
+    ni = ci[:, None] + off[..., 1]
+    on_lat = (nj >= 0) & (nj < cfg.lattice_w) & (ni >= 0) & (ni < cfg.lattice_h)
+    node = jnp.where(on_lat, ni * cfg.lattice_w + nj, 0)
+    ok = jnp.asarray(pair_ok)[sub] & on_lat & fr.mask[:, None] & node_valid[node]
+    node_flat = (oy + ni * k) * cfg.map_w + (ox + nj * k)  # [F, P]
+    free = (belief == FREE).reshape(-1)
+    hw = free.shape[0]
+    clear = []
+    for a, b, flat in groups:
+        idx = node_flat[:, a:b, None] + jnp.asarray(flat)[sub]
+        clear.append(jnp.all(free[jnp.clip(idx, 0, hw - 1)], axis=-1))
+    sees = ok & jnp.concatenate(clear, axis=1)
+    return jnp.zeros(cfg.n_nodes, jnp.int32).at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+
+
+def utility(counts: jax.Array, visited: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Counts <= min_utility become 0; visited nodes have utility 0."""
+    return jnp.where((counts <= cfg.min_utility) | visited, 0, counts).astype(jnp.int32)

@@ -1,0 +1,29 @@
+"""Where a batch of maps comes from: a PNG file, a folder of PNGs, or ``generated:N:SEED``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dare_jax.config import EnvConfig
+from dare_jax.maps.io import MapError, load_maps
+
+
+def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None):
+    """-> (names list[str], free bool[B, H, W], start int32[B, 2]) as NumPy arrays."""
+    if spec.startswith("generated:"):
+        parts = spec.split(":")
+        if len(parts) != 3 or not parts[1].isdigit() or not parts[2].lstrip("-").isdigit():
+            raise MapError(f"{spec}: expected generated:N:SEED (e.g. generated:64:0)")
+        n, seed = int(parts[1]), int(parts[2])
+        if limit is not None:
+            n = min(n, limit)
+        if n <= 0:
+            raise MapError(f"{spec}: N must be positive")
+        import jax
+
+        from dare_jax.maps.generator import generate_maps
+
+        free, start = generate_maps(jax.random.PRNGKey(seed), n, cfg)
+        names = [f"gen{seed}_{i}" for i in range(n)]
+        return names, np.asarray(free), np.asarray(start)
+    return load_maps(spec, cfg, limit=limit)
