@@ -48,7 +48,7 @@ def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "ut
     print((out / "table.md").read_text())
 
     # 3. ground truth vs belief, at the start and at the end (first planner)
-    final, _ = rollout(get_planner(planners[0]), episode_keys(seed, n_maps), jnp.asarray(free),
+    final, _ = rollout(get_planner(planners[0], cfg), episode_keys(seed, n_maps), jnp.asarray(free),
                        jnp.asarray(start), cfg, cfg.max_steps)
     k = min(4, n_maps)
     rows = [[render_belief(np.where(free[i], 0, 1).astype(np.int8), scale=1) for i in range(k)],

@@ -63,7 +63,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
              versus: str | None = None, planner_options: dict | None = None) -> dict:
     if not planners:
         raise DareError("no planners given")
-    planner_objs = {p: get_planner(p, **(planner_options or {}).get(p, {})) for p in planners}
+    planner_objs = {p: get_planner(p, cfg, **(planner_options or {}).get(p, {})) for p in planners}
     names, free, start = resolve_maps(maps, cfg, limit)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -72,25 +72,61 @@ def edge_table(belief: jax.Array, cells: jax.Array, valid: jax.Array, cfg: EnvCo
     return inside & valid[:, None] & valid[nbr] & (los | rev)
 
 
+def _neighbour_values(x: jax.Array, cfg: EnvConfig, fill) -> jax.Array:
+    """x[..., N] on the lattice -> [..., N, K]: the value at each lattice neighbour.
+
+    Static shifted slices of the (lattice_h, lattice_w) grid instead of gathers.
+    """
+    r = cfg.neighbour_radius
+    h, w = cfg.lattice_h, cfg.lattice_w
+    grid = x.reshape(x.shape[:-1] + (h, w))
+    pad = [(0, 0)] * (grid.ndim - 2) + [(r, r), (r, r)]
+    g = jnp.pad(grid, pad, constant_values=fill)
+    cols = [g[..., r + di:r + di + h, r + dj:r + dj + w].reshape(x.shape)
+            for dj, di in lattice.neighbour_offsets(cfg).tolist()]
+    return jnp.stack(cols, axis=-1)
+
+
 def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig):
-    """Bellman-Ford over the neighbour table: (dist float32[N], pred int32[N])."""
+    """Bellman-Ford over the lattice edges: (dist float32[N] metres, pred int32[N])."""
     nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])
     length = jnp.asarray(lattice.edge_lengths(cfg))
     n = cfg.n_nodes
     dist0 = jnp.full(n, INF).at[source].set(0.0)
-    pred0 = jnp.full(n, -1, jnp.int32)
 
     def relax(carry):
-        dist, pred, _ = carry
-        cand = jnp.where(edges, dist[nbr] + length[None, :], INF)
-        k = jnp.argmin(cand, axis=1)
-        best = jnp.take_along_axis(cand, k[:, None], 1)[:, 0]
-        better = best < dist - 1e-4
-        return (jnp.where(better, best, dist), jnp.where(better, nbr[jnp.arange(n), k], pred),
-                better.any())
+        dist, _, _ = carry
+        cand = jnp.where(edges, _neighbour_values(dist, cfg, INF) + length, INF)
+        best = cand.min(axis=1)
+        new = jnp.minimum(dist, best)
+        return new, cand, (new < dist - 1e-4).any()
 
-    dist, pred, _ = jax.lax.while_loop(lambda c: c[2], relax, (dist0, pred0, jnp.bool_(True)))
+    dist, _, _ = jax.lax.while_loop(lambda c: c[2], relax,
+                                    (dist0, jnp.zeros((n, cfg.n_neighbours)), jnp.bool_(True)))
+    # predecessor: the neighbour through which the distance is attained (never the self edge)
+    not_self = jnp.arange(cfg.n_neighbours) != lattice.self_slot(cfg)
+    cand = jnp.where(edges & not_self, _neighbour_values(dist, cfg, INF) + length, INF)
+    k = jnp.argmin(cand, axis=1)
+    has = (jnp.take_along_axis(cand, k[:, None], 1)[:, 0] <= dist + 1e-4) & (dist < INF) \
+        & (jnp.arange(n) != source)
+    pred = jnp.where(has, nbr[jnp.arange(n), k], -1).astype(jnp.int32)
     return dist, pred
+
+
+def distances_from(edges: jax.Array, sources: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Graph distances float32[S, N] from each of ``sources`` int32[S] (no predecessors)."""
+    length = jnp.asarray(lattice.edge_lengths(cfg))
+    s = sources.shape[0]
+    dist0 = jnp.full((s, cfg.n_nodes), INF).at[jnp.arange(s), sources].set(0.0)
+
+    def relax(carry):
+        dist, _ = carry
+        cand = jnp.where(edges[None], _neighbour_values(dist, cfg, INF) + length, INF).min(-1)
+        new = jnp.minimum(dist, cand)
+        return new, (new < dist - 1e-4).any()
+
+    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
+    return dist
 
 
 def path_mask(pred: jax.Array, target: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -98,11 +134,12 @@ def path_mask(pred: jax.Array, target: jax.Array, cfg: EnvConfig) -> jax.Array:
     n = cfg.n_nodes
 
     def body(carry):
-        node, mask = carry
+        node, mask, i = carry
         mask = mask.at[node].set(True)
-        return pred[node], mask
+        return pred[node], mask, i + 1
 
-    _, mask = jax.lax.while_loop(lambda c: c[0] >= 0, body, (target, jnp.zeros(n, jnp.bool_)))
+    _, mask, _ = jax.lax.while_loop(lambda c: (c[0] >= 0) & (c[2] < n), body,
+                                    (target, jnp.zeros(n, jnp.bool_), jnp.int32(0)))
     return mask
 
 

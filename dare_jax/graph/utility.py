@@ -86,9 +86,10 @@ def _flat_tables(cfg: EnvConfig, n_groups: int = 4):
     return node_off, pair_ok, groups
 
 
-def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
-                    cfg: EnvConfig) -> jax.Array:
-    """int32[N]: number of frontier points each valid node observes.
+def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
+                 cfg: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """Which node observes which frontier point, as a sparse stencil: ``(node int32[F, P],
+    sees bool[F, P])``: pair (f, p) says node ``node[f, p]`` sees point f when ``sees``.
 
     A segment lies in the bounding box of its two end cells, both in the map, so its
     cells need no bounds test; padded segment cells point at the node cell itself (free
@@ -115,7 +116,13 @@ def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_val
     for a, b, flat in groups:
         idx = node_flat[:, a:b, None] + jnp.asarray(flat)[sub]
         clear.append(jnp.all(free[jnp.clip(idx, 0, hw - 1)], axis=-1))
-    sees = ok & jnp.concatenate(clear, axis=1)
+    return node, ok & jnp.concatenate(clear, axis=1)
+
+
+def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
+                    cfg: EnvConfig) -> jax.Array:
+    """int32[N]: number of frontier points each valid node observes."""
+    node, sees = observations(belief, fr, start, node_valid, cfg)
     return jnp.zeros(cfg.n_nodes, jnp.int32).at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
 
 

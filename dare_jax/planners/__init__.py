@@ -25,13 +25,16 @@ def _load() -> None:
     # importing the modules registers their planners
     from dare_jax.planners import classic  # noqa: F401
     try:
-        from dare_jax.planners import nbvp, tare  # noqa: F401
+        from dare_jax.planners import nbvp, tare  # noqa: F401  (register themselves)
     except ImportError:
         pass
 
 
-def get_planner(name: str, **options) -> Planner:
+def get_planner(name: str, cfg=None, **options) -> Planner:
+    """Build planner ``name`` for env config ``cfg`` (default ``EnvConfig()``)."""
+    from dare_jax.config import EnvConfig
+
     _load()
     if name not in _BUILDERS:
         raise DareError(f"unknown planner {name!r}; available: {', '.join(sorted(_BUILDERS))}")
-    return _BUILDERS[name](**options)
+    return _BUILDERS[name](cfg=cfg or EnvConfig(), **options)
