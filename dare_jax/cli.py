@@ -76,9 +76,21 @@ def bench_env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
     print(json.dumps(res, indent=None if json_out else 2))
 
 
+def bench_planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps: str = "generated:64:0",
+                   max_steps: int = 256, seed: int = 0,
+                   json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Episodes per second per planner at one batch, beside the graph step alone."""
+    _setup_jax()
+    from dare_jax.bench import bench_planners as run
+
+    res = run(planners=tuple(p for p in planners.split(",") if p), batch=batch, maps=maps,
+              max_steps=max_steps, seed=seed)
+    print(json.dumps(res, indent=None if json_out else 2))
+
+
 GROUPS: dict[str, dict[str, Callable]] = {
     "maps": {"generate": maps_generate, "info": maps_info},
-    "bench": {"env": bench_env},
+    "bench": {"env": bench_env, "planners": bench_planners},
 }
 COMMANDS: dict[str, Callable] = {}
 

@@ -18,10 +18,11 @@ from dare_jax.planners import get_planner
 from dare_jax.viz import grid, render_belief, write_png
 
 
-def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "utility")) -> dict:
+def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "utility"),
+             max_steps: int = 256) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = EnvConfig()
+    cfg = EnvConfig(max_steps=max_steps)
     spec = f"generated:{n_maps}:{seed}"
     t0 = time.perf_counter()
     names, free, start = resolve_maps(spec, cfg)

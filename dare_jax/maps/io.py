@@ -113,10 +113,9 @@ def load_maps(path: os.PathLike, cfg: EnvConfig, limit: int | None = None):
 def render_image(free: np.ndarray, start: np.ndarray) -> np.ndarray:
     """(free[H, W], start (x, y)) -> a DARE-format image (2H, 2W) that loads back the same.
 
-    Cells are upsampled 2 x 2. A 3 x 3-cell start patch of value 208 is drawn with its top
-    row so that the 11th 208-cell in row-major order is ``start``: the patch spans columns
-    start_x - 10 .. start_x + 2 on the start row (13 cells, so index 10 is start_x) where
-    those cells are free; a patch that does not fit is refused.
+    Cells are upsampled 2 x 2. The 11 cells from start_x - 10 to start_x on the start row
+    get value 208, so the 11th 208-cell in row-major order is ``start``; they must be free
+    (a start that does not fit is refused).
     """
     free = np.asarray(free, bool)
     h, w = free.shape
@@ -140,6 +139,21 @@ def write_png(path: os.PathLike, img: np.ndarray) -> None:
     tmp = path.with_suffix(".tmp.png")
     Image.fromarray(np.asarray(img, np.uint8), mode="L").save(tmp, format="PNG")
     os.replace(tmp, path)
+
+
+def validate_maps(free: np.ndarray, start: np.ndarray, names: Sequence[str] | None = None) -> None:
+    """Refuse a batch whose start cell is outside its map or not free (arrays from any source)."""
+    free = np.asarray(free)
+    start = np.asarray(start)
+    if free.ndim != 3 or start.shape != (free.shape[0], 2):
+        raise MapError(f"expected free [B, H, W] and start [B, 2], got {free.shape} and {start.shape}")
+    for i in range(free.shape[0]):
+        name = names[i] if names is not None else f"map {i}"
+        x, y = int(start[i, 0]), int(start[i, 1])
+        if not (0 <= x < free.shape[2] and 0 <= y < free.shape[1]):
+            raise MapError(f"{name}: start cell {(x, y)} is outside the {free.shape[2]}x{free.shape[1]} map")
+        if not free[i, y, x]:
+            raise MapError(f"{name}: start cell {(x, y)} is not free")
 
 
 def map_info(name: str, free: np.ndarray, start: Sequence[int]) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from dare_jax.config import EnvConfig
-from dare_jax.maps.io import MapError, load_maps
+from dare_jax.maps.io import MapError, load_maps, validate_maps
 
 
 def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None):
@@ -25,5 +25,8 @@ def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None):
 
         free, start = generate_maps(jax.random.PRNGKey(seed), n, cfg)
         names = [f"gen{seed}_{i}" for i in range(n)]
-        return names, np.asarray(free), np.asarray(start)
-    return load_maps(spec, cfg, limit=limit)
+        free, start = np.asarray(free), np.asarray(start)
+    else:
+        names, free, start = load_maps(spec, cfg, limit=limit)
+    validate_maps(free, start, names)
+    return names, free, start

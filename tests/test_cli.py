@@ -1,0 +1,101 @@
+"""The command line: every bad input gives one clear error line and a non-zero exit."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from dare_jax.cli import main
+from dare_jax.config import EnvConfig
+from dare_jax.maps.io import MapError, render_image, validate_maps
+
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _png(path, arr):
+    Image.fromarray(np.asarray(arr, np.uint8), mode="L").save(path)
+    return path
+
+
+def test_maps_info_real(capsys, dare_maps_dir):
+    rc, out, _ = run(capsys, "maps", "info", str(dare_maps_dir / "1.png"), "--json")
+    assert rc == 0
+    info = json.loads(out)
+    assert info["map"] == "1.png" and info["shape"] == [250, 250]
+    assert info["start_cell"] == [160, 150]
+    assert 0.3 < info["free_fraction"] < 0.5 and info["free_cells"] == round(info["free_fraction"] * 62500)
+
+
+@pytest.mark.parametrize("case", ["missing", "not_png", "wrong_size", "no_start", "empty_dir", "jpeg"])
+def test_maps_info_errors(capsys, tmp_path, case):
+    if case == "missing":
+        target = tmp_path / "nope.png"
+        expect = "no such file"
+    elif case == "not_png":
+        target = tmp_path / "fake.png"
+        target.write_text("hello")
+        expect = "not a PNG"
+    elif case == "jpeg":
+        target = tmp_path / "photo.png"
+        Image.fromarray(np.full((500, 500), 195, np.uint8)).save(target, format="JPEG")
+        expect = "not a PNG"
+    elif case == "wrong_size":
+        target = _png(tmp_path / "small.png", np.full((100, 120), 195))
+        expect = "wrong size"
+    elif case == "no_start":
+        img = np.full((500, 500), 127, np.uint8)
+        img[100:300, 100:300] = 195
+        target = _png(tmp_path / "nostart.png", img)
+        expect = "no start cell"
+    else:
+        target = tmp_path / "empty"
+        target.mkdir()
+        expect = "holds no .png"
+    rc, out, err = run(capsys, "maps", "info", str(target), "--json")
+    assert rc != 0 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0] and str(target) in lines[0], err
+
+
+def test_start_not_free_refused():
+    free = np.ones((1, 20, 20), bool)
+    free[0, 5, 7] = False
+    with pytest.raises(MapError, match=r"start cell \(7, 5\) is not free"):
+        validate_maps(free, np.array([[7, 5]]), ["m.png"])
+    with pytest.raises(MapError, match="outside"):
+        validate_maps(free, np.array([[70, 5]]))
+
+
+def test_maps_generate_roundtrip(capsys, tmp_path):
+    rc, out, err = run(capsys, "maps", "generate", "--n", "3", "--seed", "1", "--out", str(tmp_path))
+    assert rc == 0, err
+    rc, out, _ = run(capsys, "maps", "info", str(tmp_path), "--json")
+    rows = [json.loads(l) for l in out.strip().splitlines()]
+    assert [r["map"] for r in rows] == ["0.png", "1.png", "2.png"]
+    assert all(0.35 <= r["free_fraction"] <= 0.5 for r in rows)
+    # same seed, same maps
+    other = tmp_path / "again"
+    assert run(capsys, "maps", "generate", "--n", "3", "--seed", "1", "--out", str(other))[0] == 0
+    for i in range(3):
+        assert (np.asarray(Image.open(tmp_path / f"{i}.png")) == np.asarray(Image.open(other / f"{i}.png"))).all()
+
+
+def test_unknown_command_and_planner(capsys, tmp_path):
+    rc, _, err = run(capsys, "frobnicate")
+    assert rc == 2 and "unknown command" in err
+    rc, _, err = run(capsys, "evaluate", "--planners", "nearest,bogus", "--maps", "generated:2:0",
+                     "--out", str(tmp_path))
+    assert rc == 1 and "unknown planner 'bogus'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_render_image_refuses_unencodable_start():
+    free = np.ones((250, 250), bool)
+    with pytest.raises(MapError):
+        render_image(free, np.array([3, 100]))

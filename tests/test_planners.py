@@ -1,0 +1,66 @@
+"""Planners: legal hops, episodes that finish, reproducibility, batched == looped."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dare_jax.env import env as E
+from dare_jax.env.rollout import rollout
+from dare_jax.evaluation.harness import episode_keys
+from dare_jax.graph import lattice
+from dare_jax.planners import available, get_planner
+from tests.helpers import TINY, tiny_maps
+
+PLANNERS = ["nearest", "utility", "nbvp", "tare"]
+
+
+def test_registry():
+    assert set(PLANNERS) <= set(available())
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_planner_explores_tiny_maps(name):
+    free, start = tiny_maps(4)
+    planner = get_planner(name, TINY)
+    keys = episode_keys(0, 4)
+    st, tr = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+    assert bool(st.done.all()), f"{name} did not finish: steps {st.steps}"
+    assert int(st.refused.sum()) == 0 and bool(tr.accepted.all())
+    assert not bool(st.overflow.any())
+    # every recorded hop is along an edge of the graph the robot saw: distances add up
+    lengths = lattice.edge_lengths(TINY)
+    assert (np.asarray(st.distance) <= np.asarray(st.steps) * lengths.max() + 1e-3).all()
+    assert (np.asarray(st.distance) >= np.asarray(st.steps) * lengths[lengths > 0].min() - 1e-3).all()
+    # the plan starts with the hop taken
+    plan0 = np.asarray(tr.plan)[0]
+    node0 = np.asarray(tr.node)[0]
+    assert ((plan0[:, 0] == node0) | (plan0[:, 0] < 0)).all()
+    # same keys, same result
+    st2, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+    np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
+
+
+@pytest.mark.parametrize("name", ["nearest", "nbvp"])
+def test_batched_equals_single(name):
+    free, start = tiny_maps(3)
+    planner = get_planner(name, TINY)
+    keys = episode_keys(3, 3)
+    batch, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, 40)
+    for i in range(3):
+        one, _ = rollout(planner, keys[i:i + 1], jnp.asarray(free[i:i + 1]), jnp.asarray(start[i:i + 1]), TINY, 40)
+        assert float(one.distance[0]) == pytest.approx(float(batch.distance[i]), abs=1e-4)
+        assert int(one.steps[0]) == int(batch.steps[i])
+
+
+def test_nearest_goes_to_nearest_utility_node():
+    free, start = tiny_maps(1)
+    st = E.reset(jax.random.PRNGKey(0), jnp.asarray(free[0]), jnp.asarray(start[0]), TINY)
+    hop, _, plan = get_planner("nearest", TINY).act((), st)
+    g = jax.tree_util.tree_map(np.asarray, st.graph)
+    target = plan[plan >= 0][-1]
+    d = np.where((g.utility > 0) & (g.dist < 1e8), g.dist, np.inf)
+    assert g.dist[target] == pytest.approx(d.min())
+    assert g.edges[g.robot][list(lattice.neighbour_table(TINY)[0][g.robot]).index(int(hop))]

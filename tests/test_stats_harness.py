@@ -1,0 +1,45 @@
+"""Paired statistics and the evaluation harness outputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from dare_jax.config import EnvConfig
+from dare_jax.evaluation.harness import evaluate
+from dare_jax.evaluation.stats import gap, paired_comparison
+
+
+def test_paired_comparison_against_hand_computation():
+    a = np.array([500.0, 520, 610, 480, 555])
+    b = np.array([510.0, 530, 600, 500, 560])
+    r = paired_comparison(a, b)
+    diff = a - b
+    t = diff.mean() / (diff.std(ddof=1) / np.sqrt(len(diff)))
+    assert r["t"] == pytest.approx(t)
+    assert r["p_value"] == pytest.approx(stats.t.cdf(t, df=len(diff) - 1))
+    assert r["win_rate"] == pytest.approx(0.8)
+    assert gap(563.0, 499.0) == pytest.approx(0.12826, abs=1e-4)
+    with pytest.raises(ValueError):
+        paired_comparison(a, b[:3])
+
+
+def test_evaluate_writes_outputs(tmp_path):
+    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    res = evaluate(["nearest", "utility"], "generated:3:0", tmp_path, cfg, seed=0, gif=True, gif_limit=1)
+    data = json.loads((tmp_path / "results.json").read_text())
+    for name in ("nearest", "utility"):
+        p = data["planners"][name]
+        assert len(p["episodes"]) == 3 and {"map", "distance_m", "steps", "success"} <= set(p["episodes"][0])
+        d = [e["distance_m"] for e in p["episodes"]]
+        assert p["mean_m"] == pytest.approx(np.mean(d), abs=1e-3)
+        # a 6-step cap cannot finish: failures are counted, not dropped
+        assert p["success_rate"] == 0.0 and all(e["steps"] == 6 for e in p["episodes"])
+    table = (tmp_path / "table.md").read_text()
+    assert "nearest" in table and "win rate" in table
+    assert (tmp_path / "distances.png").stat().st_size > 1000
+    assert (tmp_path / "gifs" / "nearest" / "gen0_0.gif").stat().st_size > 1000
+    assert data["config"]["max_steps"] == 6 and res["config"]["n_maps"] == 3
