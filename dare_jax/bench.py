@@ -14,6 +14,7 @@ from dare_jax.env.rollout import reset_batch
 from dare_jax.graph.observation import observe
 from dare_jax.maps.sources import resolve_maps
 from dare_jax.planners.classic import NEAREST
+from dare_jax.runtime import batch_sharding
 
 
 def _tile(a: np.ndarray, b: int) -> np.ndarray:
@@ -48,8 +49,11 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
     rows = []
     for b in batch_sizes:
         keys = jax.random.split(jax.random.PRNGKey(seed), b)
-        states = jax.jit(reset_batch, static_argnums=3)(keys, jnp.asarray(_tile(free, b)),
-                                                         jnp.asarray(_tile(start, b)), cfg)
+        f_b, s_b = jnp.asarray(_tile(free, b)), jnp.asarray(_tile(start, b))
+        sh = batch_sharding()
+        if sh is not None and b % len(jax.devices()) == 0:
+            keys, f_b, s_b = jax.device_put((keys, f_b, s_b), sh)
+        states = jax.jit(reset_batch, static_argnums=3)(keys, f_b, s_b, cfg)
         jax.block_until_ready(states)
         t0 = time.perf_counter()
         compiled = run.lower(states).compile()
@@ -65,7 +69,7 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
             "ms_per_batch_step": round(1000 * dt / steps, 3),
             "compile_s": round(compile_s, 2),
             "state_bytes_per_env": state_bytes(states) // b,
-            "device": jax.devices()[0].device_kind,
+            "device": jax.devices()[0].device_kind, "devices": len(jax.devices()),
         })
     return {"benchmark": "env", "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
             "steps": steps, "maps": maps, "results": rows,

@@ -93,6 +93,7 @@ GROUPS: dict[str, dict[str, Callable]] = {
     "bench": {"env": bench_env, "planners": bench_planners},
 }
 COMMANDS: dict[str, Callable] = {}
+SUBCOMMANDS: dict[str, dict[str, Callable]] = {}  # "dare-jax demos info ..." beside "dare-jax demos ..."
 
 
 def _register_optional() -> None:
@@ -103,9 +104,13 @@ def _register_optional() -> None:
         return
     GROUPS["bench"].update(getattr(commands, "BENCH", {}))
     COMMANDS.update(getattr(commands, "COMMANDS", {}))
+    SUBCOMMANDS.update(getattr(commands, "SUBCOMMANDS", {}))
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dare_jax.runtime import configure_cpu_devices
+
+    configure_cpu_devices()
     argv = list(sys.argv[1:] if argv is None else argv)
     _register_optional()
     names = sorted(GROUPS) + sorted(COMMANDS)
@@ -121,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if head in GROUPS:
             tyro.extras.subcommand_cli_from_dict(GROUPS[head], prog=f"dare-jax {head}", args=rest)
+        elif head in SUBCOMMANDS and rest and rest[0] in SUBCOMMANDS[head]:
+            tyro.cli(SUBCOMMANDS[head][rest[0]], prog=f"dare-jax {head} {rest[0]}", args=rest[1:])
         elif head in COMMANDS:
             tyro.cli(COMMANDS[head], prog=f"dare-jax {head}", args=rest)
         else:

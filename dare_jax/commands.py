@@ -14,8 +14,11 @@ from dare_jax.errors import DareError
 def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", out: Path = Path("outputs/eval"),
              limit: int | None = None, max_steps: int = 128, seed: int = 0, batch: int = 64,
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
-             max_frontiers: int | None = None) -> None:
-    """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs)."""
+             max_frontiers: int | None = None, sensor_footprint: int = 3) -> None:
+    """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
+
+    ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
+    """
     from dare_jax.cli import _setup_jax
 
     _setup_jax()
@@ -27,7 +30,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     names = [p.strip() for p in planners.split(",") if p.strip()]
     if max_steps <= 0:
         raise DareError(f"--max-steps must be positive, got {max_steps}")
-    cfg = EnvConfig(max_steps=max_steps)
+    cfg = EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint)
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus)
@@ -48,3 +51,52 @@ def demo(out: Path = Path("outputs/demo"), n_maps: int = 8, seed: int = 0,
 
 COMMANDS = {"evaluate": evaluate, "demo": demo}
 BENCH: dict = {}
+
+
+def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
+          shard: str | None = None, batch: int = 16, max_steps: int = 256, random_start: bool = True,
+          shard_episodes: int = 64, limit_maps: int | None = None) -> None:
+    """Generate (or resume) a demonstration corpus with the ground-truth planner."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.config import EnvConfig
+    from dare_jax.data.demos import generate
+
+    if episodes <= 0:
+        raise DareError(f"--episodes must be positive, got {episodes}")
+    res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps), shard=shard, batch=batch,
+                   random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps)
+    print(json.dumps(res))
+
+
+def demos_info(corpus: tyro.conf.Positional[list[Path]],
+               json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Counts and statistics of one or more corpus folders."""
+    from dare_jax.data.corpus import corpus_info
+
+    info = corpus_info(corpus)
+    print(json.dumps(info, indent=None if json_out else 2))
+
+
+def bench_expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int = 256, seed: int = 0,
+                 json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Ground-truth planner: episodes per hour and seconds per planning step (batched)."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.bench import bench_planners
+
+    res = bench_planners(planners=("optimal",), batch=batch, maps=maps, max_steps=max_steps, seed=seed)
+    row = res["results"][0]
+    out = {"benchmark": "expert", "device": res["device"], "batch": batch, "maps": maps,
+           "episodes_per_hour": round(3600 * row["episodes_per_s"], 1),
+           "s_per_planning_step": round(1.0 / row["env_steps_per_s"], 5),
+           "mean_steps": row["mean_steps"], "success_rate": row["success_rate"], "compile_s": row["compile_s"],
+           "authors_reference": {"episodes_per_hour_two_processes": 69, "s_per_planning_step": 1.25}}
+    print(json.dumps(out, indent=None if json_out else 2))
+
+
+COMMANDS["demos"] = demos
+SUBCOMMANDS = {"demos": {"info": demos_info}}
+BENCH["expert"] = bench_expert

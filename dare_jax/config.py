@@ -26,11 +26,15 @@ class EnvConfig:
     max_steps: int = 128  # episode step cap
     max_frontiers: int = 192  # padding of the down-sampled frontier list (max seen on 64 DARE maps: 106)
     neighbour_radius: int = 2  # lattice neighbours per axis (2 -> 5 x 5 block)
+    sensor_footprint: int = 3  # 3: the authors' sensor.py (default); 1: SPEC.md's text
+    #   (3: a ray reveals the 3 x 3 patch around each of its cells; 1: only its cells)
 
     def __post_init__(self):
         for name in ("map_h", "map_w", "n_rays", "max_steps", "max_frontiers"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"EnvConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.sensor_footprint not in (1, 3):
+            raise ValueError(f"EnvConfig.sensor_footprint must be 1 or 3, got {self.sensor_footprint}")
         for name in ("sensor_range", "node_resolution", "utility_range", "frontier_voxel"):
             cells = getattr(self, name) / self.cell_size
             if abs(cells - round(cells)) > 1e-6 or round(cells) < 1:

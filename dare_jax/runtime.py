@@ -6,6 +6,29 @@ import os
 from pathlib import Path
 
 
+def configure_cpu_devices() -> None:
+    """``DARE_JAX_CPU_DEVICES=N`` splits the host CPU into N XLA devices (one thread each), so
+    batched work shards over cores with ``jax.sharding`` (must run before jax is imported)."""
+    n = os.environ.get("DARE_JAX_CPU_DEVICES")
+    if not n:
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        flags += f" --xla_force_host_platform_device_count={int(n)}"
+    os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def batch_sharding():
+    """A NamedSharding that splits axis 0 over all local devices (None for one device)."""
+    import jax
+    from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+    if len(jax.devices()) == 1:
+        return None
+    mesh = jax.make_mesh((len(jax.devices()),), ("batch",), axis_types=(AxisType.Auto,))
+    return NamedSharding(mesh, PartitionSpec("batch"))
+
+
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     """Turn on JAX's persistent compilation cache (``$DARE_JAX_CACHE`` or ~/.cache/dare-jax/xla)."""
     import jax

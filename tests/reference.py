@@ -52,10 +52,13 @@ def reference_sense(belief: np.ndarray, free_gt: np.ndarray, robot_cell, cfg: En
         for (x, y) in cells[:-1]:  # the end cell is never revealed
             if not _inside(x, y, h, w):
                 break  # the ray left the map
-            if free_gt[y, x]:
-                belief[y, x] = FREE
-            else:
-                belief[y, x] = OCCUPIED
+            # footprint 1 (SPEC.md): the cell itself; 3 (authors' sensor.py): its 3 x 3 patch
+            r0 = cfg.sensor_footprint // 2
+            for yy in range(y - r0, y + r0 + 1):
+                for xx in range(x - r0, x + r0 + 1):
+                    if _inside(xx, yy, h, w):
+                        belief[yy, xx] = FREE if free_gt[yy, xx] else OCCUPIED
+            if not free_gt[y, x]:
                 break  # the first occupied cell is revealed, then the ray stops
     return belief
 

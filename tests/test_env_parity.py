@@ -6,6 +6,8 @@ room maps, one of them with an open border so that lidar rays leave the map.
 
 from __future__ import annotations
 
+import dataclasses
+
 import functools
 import os
 import sys
@@ -112,17 +114,21 @@ def _sweep_and_compare(free, poses, cfg, label):
     return beliefs
 
 
-def test_sense_real_maps():
+@pytest.mark.parametrize("footprint", [3, 1])
+def test_sense_real_maps(footprint):
     names, free, starts = real_maps()
+    cfg = dataclasses.replace(FULL, sensor_footprint=footprint)
     for m in range(len(names)):
         poses = [starts[m]] + random_free_cells(free[m], 4, seed=m)
-        _sweep_and_compare(free[m], poses, FULL, names[m])
+        _sweep_and_compare(free[m], poses, cfg, names[m])
 
 
-def test_sense_synthetic_maps():
+@pytest.mark.parametrize("footprint", [3, 1])
+def test_sense_synthetic_maps(footprint):
+    cfg = dataclasses.replace(SMALL, sensor_footprint=footprint)
     for idx, (free, start) in enumerate(synthetic_maps()):
         poses = [start] + random_free_cells(free, 4, seed=100 + idx)
-        _sweep_and_compare(free, poses, SMALL, f"synthetic {idx}")
+        _sweep_and_compare(free, poses, cfg, f"synthetic {idx}")
 
 
 def test_sense_open_border_rays_leave_map():
@@ -154,7 +160,7 @@ def test_sense_full_sensor_on_small_map():
 
 def test_sense_keeps_known_cells_and_does_not_reveal_end_cell():
     """An all-free map with a sensor shorter than the map: the ray end cells stay unknown."""
-    cfg = small_config(n_rays=8, sensor_range=4.0)  # 10 cells, rays at 45 degrees
+    cfg = small_config(n_rays=8, sensor_range=4.0, sensor_footprint=1)  # 10 cells, rays at 45 degrees
     free = np.ones((60, 60), bool)
     centre = np.array([30, 30], np.int32)
     b = lib_sense(np.full((60, 60), ref.UNKNOWN, np.int8), free, centre, cfg)

@@ -25,37 +25,57 @@ class Trace:
     plan: jax.Array  # int32[plan_len] planned path chosen at the step
     done: jax.Array  # bool
     accepted: jax.Array  # bool the planner's action was an edge (or the episode was done)
+    graph: dict | None = None  # with record_graph: the graph BEFORE the step (valid, utility,
+    #                            guidepost, edges, robot) and the hop's neighbour index "action"
 
 
 def reset_batch(keys, free, start, cfg: EnvConfig):
     return jax.vmap(lambda k, f, s: E.reset(k, f, s, cfg))(keys, free, start)
 
 
-def _one_step(planner: Planner, cfg: EnvConfig, state, pstate):
+def _one_step(planner: Planner, cfg: EnvConfig, record_graph: bool, state, pstate):
     target, pstate, plan = planner.act(pstate, state)
     new, ok = E.step(state, target, cfg)
-    return new, pstate, Trace(node=new.node, plan=plan, done=new.done, accepted=ok | state.done)
+    graph = None
+    if record_graph:
+        g = state.graph
+        k, _ = E.edge_slot(g, state.node, target, cfg)
+        graph = {"valid": g.valid, "utility": jnp.minimum(g.utility, 255).astype(jnp.uint8),
+                 "guidepost": g.guidepost, "edges": g.edges, "robot": g.robot.astype(jnp.int16),
+                 "action": k.astype(jnp.int16)}
+    return new, pstate, Trace(node=new.node, plan=plan, done=new.done, accepted=ok | state.done, graph=graph)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record"))
+@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))
 def rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array,
-            cfg: EnvConfig, n_steps: int, record: bool = False):
+            cfg: EnvConfig, n_steps: int, record: bool = False, record_graph: bool = False):
     """Run ``planner`` on a batch of maps for at most ``n_steps`` steps.
 
     ``keys`` int PRNG keys [B] (one per episode: env and planner keys are split from it).
-    Returns (final EnvState batch, Trace [n_steps, B] when ``record`` else None).
+    Returns (final EnvState batch, Trace [n_steps, B] when ``record`` else None);
+    ``record_graph`` (implies ``record``) also keeps each step's graph for demonstrations.
     """
+    record = record or record_graph
     b = free.shape[0]
     k_env, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
     states = reset_batch(k_env, free, start, cfg)
     pstates = jax.vmap(planner.init)(k_plan, states)
-    step = jax.vmap(functools.partial(_one_step, planner, cfg))
+    step = jax.vmap(functools.partial(_one_step, planner, cfg, record_graph))
 
     if record:
+        n, kk = cfg.n_nodes, cfg.n_neighbours
+        graph0 = None
+        if record_graph:
+            graph0 = {"valid": jnp.zeros((n_steps, b, n), jnp.bool_),
+                      "utility": jnp.zeros((n_steps, b, n), jnp.uint8),
+                      "guidepost": jnp.zeros((n_steps, b, n), jnp.bool_),
+                      "edges": jnp.zeros((n_steps, b, n, kk), jnp.bool_),
+                      "robot": jnp.zeros((n_steps, b), jnp.int16),
+                      "action": jnp.zeros((n_steps, b), jnp.int16)}
         trace0 = Trace(node=jnp.zeros((n_steps, b), jnp.int32),
                        plan=jnp.full((n_steps, b, planner.plan_len), -1, jnp.int32),
                        done=jnp.ones((n_steps, b), jnp.bool_),
-                       accepted=jnp.ones((n_steps, b), jnp.bool_))
+                       accepted=jnp.ones((n_steps, b), jnp.bool_), graph=graph0)
     else:
         trace0 = None
 

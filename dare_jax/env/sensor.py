@@ -8,6 +8,8 @@ of a reveal mask, then the belief takes ground truth wherever the mask is set.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -30,8 +32,12 @@ def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> ja
     occ_before = jnp.cumsum(occ, axis=1) - occ
     seen = inb & (occ_before == 0)
     flat = jnp.where(seen, ys * w + xs, h * w)  # out-of-range index -> dropped
-    mask = jnp.zeros(h * w, jnp.bool_).at[flat.reshape(-1)].set(True, mode="drop")
-    return mask.reshape(h, w)
+    mask = jnp.zeros(h * w, jnp.bool_).at[flat.reshape(-1)].set(True, mode="drop").reshape(h, w)
+    if cfg.sensor_footprint == 3:  # the authors' "3x3 aoe sensor to fix discretization error"
+        m = jnp.pad(mask, 1)
+        mask = functools.reduce(jnp.logical_or, [m[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+                                                 for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    return mask
 
 
 def sense(belief: jax.Array, free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:

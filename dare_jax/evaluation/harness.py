@@ -71,6 +71,8 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
         "env": cfg.to_dict(), "maps": maps, "n_maps": len(names), "seed": seed, "max_steps": cfg.max_steps,
         "batch": batch, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
     }}
+    if versus is not None and versus not in planners:
+        raise DareError(f"--versus {versus!r} is not among the planners {', '.join(planners)}")
     total = len(names) * len(planners)
     with tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True) as bar:
         for pname, planner in planner_objs.items():
@@ -95,7 +97,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
             }
             if gif:
                 _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit)
-    report.finish(results, out, versus=versus)
+            report.finish(results, out, versus=versus)  # after every planner: partial results survive
     return results
 
 

@@ -120,10 +120,31 @@ def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid:
 
 
 def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
-                    cfg: EnvConfig) -> jax.Array:
-    """int32[N]: number of frontier points each valid node observes."""
-    node, sees = observations(belief, fr, start, node_valid, cfg)
-    return jnp.zeros(cfg.n_nodes, jnp.int32).at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+                    cfg: EnvConfig, chunk: int = 32) -> jax.Array:
+    """int32[N]: number of frontier points each valid node observes.
+
+    Points are compacted at the front of the padded list, so the work runs over chunks of
+    ``chunk`` points only as far as the real count (under vmap: the batch's largest).
+    """
+    f = fr.cells.shape[0]
+    chunk = min(chunk, f)
+    n_chunks = -(-f // chunk)
+    cells = jnp.pad(fr.cells, ((0, n_chunks * chunk - f), (0, 0)))
+    mask = jnp.pad(fr.mask, (0, n_chunks * chunk - f))
+    used = -(-jnp.minimum(fr.count, f) // chunk)
+
+    def body(carry):
+        c, counts = carry
+        part = Frontiers(cells=jax.lax.dynamic_slice_in_dim(cells, c * chunk, chunk),
+                         mask=jax.lax.dynamic_slice_in_dim(mask, c * chunk, chunk),
+                         count=fr.count, overflow=fr.overflow)
+        node, sees = observations(belief, part, start, node_valid, cfg)
+        counts = counts.at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+        return c + 1, counts
+
+    _, counts = jax.lax.while_loop(lambda c: c[0] < used, body,
+                                   (jnp.int32(0), jnp.zeros(cfg.n_nodes, jnp.int32)))
+    return counts
 
 
 def utility(counts: jax.Array, visited: jax.Array, cfg: EnvConfig) -> jax.Array:

@@ -1,0 +1,94 @@
+"""Generate a demonstration corpus with the ground-truth planner, batched and resumable.
+
+Episode ``e`` (global index) runs on map ``e % n_maps`` with key ``fold_in(seed, e)``;
+with ``random_start`` its start is a free cell drawn with that key (the authors start
+training episodes at random; the lattice is anchored at the start, as in the paper).
+Everything about an episode follows from (arguments, e), so a killed run resumed with the
+same arguments produces exactly the missing episodes, and ``--shard i/n`` splits the
+index range across machines.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from dare_jax.config import EnvConfig
+from dare_jax.data.corpus import CorpusWriter, episode_range
+from dare_jax.env.rollout import rollout
+from dare_jax.errors import DareError
+from dare_jax.maps.sources import resolve_maps
+from dare_jax.planners import get_planner
+
+
+def random_free_start(key: jax.Array, free: jax.Array) -> jax.Array:
+    """A free cell (x, y) drawn uniformly."""
+    h, w = free.shape
+    flat = jax.random.categorical(key, jnp.where(free.reshape(-1), 0.0, -jnp.inf))
+    return jnp.stack([flat % w, flat // w]).astype(jnp.int32)
+
+
+def episode_setup(seed: int, indices: np.ndarray, free: np.ndarray, start: np.ndarray, random_start: bool):
+    base = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices))
+    m = indices % free.shape[0]
+    f = jnp.asarray(free[m])
+    if random_start:
+        k_start = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+        s = jax.vmap(random_free_start)(k_start, f)
+    else:
+        s = jnp.asarray(start[m])
+    return keys, f, s, m
+
+
+def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, shard: str | None = None,
+             batch: int = 16, random_start: bool = True, shard_episodes: int = 64,
+             planner: str = "optimal", limit_maps: int | None = None) -> dict:
+    names, free, start = resolve_maps(maps, cfg, limit_maps)
+    rng = episode_range(episodes, shard)
+    meta = {"producer": "dare_jax.data.demos", "planner": planner, "maps": maps, "n_maps": len(names),
+            "episodes": episodes, "seed": seed, "shard": shard, "random_start": random_start,
+            "max_steps": cfg.max_steps}
+    writer = CorpusWriter(out, cfg, meta, shard_episodes, resume=True)
+    todo = np.array([e for e in rng if e not in writer.done_episodes], np.int64)
+    pl = get_planner(planner, cfg)
+    t0 = time.perf_counter()
+    kept = failed = steps_total = 0
+    with writer, tqdm(total=len(rng), initial=len(rng) - len(todo), desc="episodes", unit="ep",
+                      dynamic_ncols=True) as bar:
+        for a in range(0, len(todo), batch):
+            idx = todo[a:a + batch]
+            pad = np.concatenate([idx, np.full(batch - len(idx), idx[-1])]) if len(idx) < batch else idx
+            keys, f, s, m = episode_setup(seed, pad, free, start, random_start)
+            st, tr = rollout(pl, keys, f, s, cfg, cfg.max_steps, record_graph=True)
+            g = jax.tree_util.tree_map(np.asarray, tr.graph)
+            dist, nsteps, done = np.asarray(st.distance), np.asarray(st.steps), np.asarray(st.done)
+            overflow = np.asarray(st.overflow)
+            s_np = np.asarray(s)
+            for j, e in enumerate(idx):
+                name = names[m[j]]
+                t = int(nsteps[j])
+                if overflow[j]:
+                    raise DareError(f"episode {e} on {name}: more frontier points than max_frontiers="
+                                    f"{cfg.max_frontiers}; raise it")
+                if not done[j] or t == 0:
+                    writer.add_failed(int(e), name, t, float(dist[j]), seed=seed,
+                                      reason="step cap" if not done[j] else "no steps")
+                    failed += 1
+                    continue
+                writer.add({"index": int(e), "map": name, "seed": seed, "start": s_np[j], "steps": t,
+                            "distance_m": float(dist[j]), "success": True,
+                            **{k: v[:t, j] for k, v in g.items()}})
+                kept += 1
+                steps_total += t
+            bar.update(len(idx))
+            el = time.perf_counter() - t0
+            bar.set_postfix(ok=kept, failed=failed, eph=f"{3600 * (kept + failed) / max(el, 1e-9):.0f}/h")
+    wall = time.perf_counter() - t0
+    return {"out": str(out), "episodes_run": int(len(todo)), "kept": kept, "failed": failed, "steps": steps_total,
+            "wall_s": round(wall, 2), "episodes_per_hour": round(3600 * len(todo) / wall, 1) if len(todo) else None}

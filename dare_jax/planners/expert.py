@@ -1,0 +1,203 @@
+"""The ground-truth demonstration planner: the paper's "Optimal" (Algorithm 1).
+
+It sees the ground truth. Once per map (``prepare``): the lattice graph on the
+ground-truth free space and its all-pairs shortest path lengths (Floyd-Warshall in JAX);
+the ground-truth frontiers, i.e. free cells next to a wall (0.4 m cells, not
+down-sampled); and which of them each node observes (within the utility range with line
+of sight on the ground truth, the same stencil kernel as the belief utility).
+
+Each step: frontier cells the belief has seen free are done, and so are cells that a
+node the robot already visited observes (standing there again cannot reveal them; this
+keeps the planner from returning to a pose forever). ``tries`` probabilistic greedy set
+covers (sample a node with probability proportional to the frontier cells it still
+covers, remove those, repeat) run vectorised; each chosen set gets the shortest open
+tour from the robot (JAX nearest neighbour + 2-opt + or-opt on the all-pairs
+distances); the shortest tour wins and the robot takes one hop along the shortest path
+to its first viewpoint. When the remaining frontier set did not change since the last
+step, the last viewpoints are reused (no new set cover). If no ground-truth frontier is
+left but the belief still shows utility, it goes to the nearest node with utility.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dare_jax.config import EnvConfig
+from dare_jax.env.types import FREE, OCCUPIED, Frontiers
+from dare_jax.graph import lattice
+from dare_jax.graph.graph import INF, edge_table
+from dare_jax.graph.utility import observations
+from dare_jax.planners import register
+from dare_jax.planners.base import Planner
+from dare_jax.planners.classic import nearest_act
+from dare_jax.planners.tour import solve_open_tour
+
+
+@struct.dataclass
+class MapPrep:
+    valid: jax.Array  # bool[N] lattice slot free in the ground truth
+    edges: jax.Array  # bool[N, K] ground-truth graph
+    apsp: jax.Array  # float32[N, N] all-pairs shortest path lengths (metres), INF unreachable
+    f_cells: jax.Array  # int32[F, 2] ground-truth frontier cells
+    f_mask: jax.Array  # bool[F]
+    obs_node: jax.Array  # int32[F, P] observer slots per frontier cell (stencil)
+    obs_sees: jax.Array  # bool[F, P]
+    cover_bits: jax.Array  # uint32[N, F / 32] node n observes frontier cell f (bit f)
+    overflow: jax.Array  # bool: more ground-truth frontier cells than the padding
+
+
+@struct.dataclass
+class ExpertState:
+    key: jax.Array
+    prep: MapPrep
+    last_unseen: jax.Array  # bool[F] remaining frontier set at the last set cover
+    last_chosen: jax.Array  # bool[N] viewpoints chosen then
+
+
+def floyd_warshall(edges: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
+    nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])
+    length = jnp.asarray(lattice.edge_lengths(cfg))
+    n = cfg.n_nodes
+    d = jnp.full((n, n), INF, jnp.float32)
+    rows = jnp.broadcast_to(jnp.arange(n)[:, None], nbr.shape)
+    d = d.at[rows, nbr].min(jnp.where(edges, length[None, :], INF))
+    d = d.at[jnp.arange(n), jnp.arange(n)].set(jnp.where(valid, 0.0, INF))
+
+    def body(k, d):
+        return jnp.minimum(d, d[:, k, None] + d[None, k, :])
+
+    return jax.lax.fori_loop(0, n, body, d)
+
+
+def ground_truth_frontiers(free_gt: jax.Array, max_cells: int):
+    """Free cells with an occupied 8-neighbour (inside the map), padded."""
+    occ = jnp.pad(~free_gt, 1, constant_values=False)
+    h, w = free_gt.shape
+    near = jnp.zeros_like(free_gt)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if (dx, dy) != (0, 0):
+                near = near | occ[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+    front = free_gt & near
+    count = front.sum()
+    (flat,) = jnp.nonzero(front.reshape(-1), size=max_cells, fill_value=0)
+    mask = jnp.arange(max_cells) < count
+    cells = jnp.stack([flat % w, flat // w], -1).astype(jnp.int32)
+    return jnp.where(mask[:, None], cells, 0), mask, count > max_cells
+
+
+def prepare(free_gt: jax.Array, start: jax.Array, cfg: EnvConfig, max_cells: int = 4096) -> MapPrep:
+    gt_belief = jnp.where(free_gt, FREE, OCCUPIED).astype(jnp.int8)
+    cells, inb = lattice.node_cells(start, cfg)
+    h, w = free_gt.shape
+    valid = inb & free_gt[jnp.clip(cells[:, 1], 0, h - 1), jnp.clip(cells[:, 0], 0, w - 1)]
+    edges = edge_table(gt_belief, cells, valid, cfg)
+    apsp = floyd_warshall(edges, valid, cfg)
+    f_cells, f_mask, f_over = ground_truth_frontiers(free_gt, max_cells)
+    fr = Frontiers(cells=f_cells, mask=f_mask, count=f_mask.sum().astype(jnp.int32), overflow=f_over)
+    obs_node, obs_sees = observations(gt_belief, fr, start, valid, cfg)
+    f, p = obs_node.shape
+    dense = jnp.zeros((cfg.n_nodes, f), jnp.bool_)
+    fid = jnp.broadcast_to(jnp.arange(f)[:, None], (f, p))
+    dense = dense.at[obs_node.reshape(-1), fid.reshape(-1)].max(obs_sees.reshape(-1))
+    return MapPrep(valid=valid, edges=edges, apsp=apsp, f_cells=f_cells, f_mask=f_mask, obs_node=obs_node,
+                   obs_sees=obs_sees, cover_bits=pack_bits(dense), overflow=f_over)
+
+
+def pack_bits(x: jax.Array) -> jax.Array:
+    """bool[..., F] (F a multiple of 32) -> uint32[..., F / 32]."""
+    f = x.shape[-1]
+    words = x.reshape(x.shape[:-1] + (f // 32, 32)).astype(jnp.uint32)
+    return jnp.sum(words << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+
+
+def bitset_cover(key: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, candidate: jax.Array,
+                 max_viewpoints: int) -> jax.Array:
+    """One probabilistic greedy set cover on bitsets -> chosen bool[N].
+
+    ``cover_bits`` uint32[N, W], ``uncovered`` uint32[W] (cells still to cover). Each
+    pick samples a node with probability proportional to the popcount of what it still
+    covers; stops when nothing coverable is left.
+    """
+    n = cover_bits.shape[0]
+    bits = jnp.where(candidate[:, None], cover_bits, jnp.uint32(0))
+
+    def cond(c):
+        i, _, left, rem = c
+        return (i < max_viewpoints) & (rem.sum() > 0)
+
+    def body(c):
+        i, chosen, left, rem = c
+        k = jax.random.categorical(jax.random.fold_in(key, i),
+                                   jnp.where(rem > 0, jnp.log(rem.astype(jnp.float32)), -jnp.inf))
+        left = left & ~bits[k]
+        rem = jax.lax.population_count(bits & left[None, :]).sum(-1)
+        return i + 1, chosen.at[k].set(True), left, rem
+
+    rem0 = jax.lax.population_count(bits & uncovered[None, :]).sum(-1)
+    _, chosen, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros(n, jnp.bool_), uncovered, rem0))
+    return chosen
+
+
+def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_iters: int = 128,
+                restarts: int = 1, max_cells: int = 4096) -> Planner:
+    if max_cells % 32:
+        raise ValueError(f"max_cells must be a multiple of 32, got {max_cells}")
+    nbr_t = jnp.asarray(lattice.neighbour_table(cfg)[0])
+    length_t = jnp.asarray(lattice.edge_lengths(cfg))
+    v = max_viewpoints
+
+    def init(key, state):
+        prep = prepare(state.free_gt, state.start, cfg, max_cells)
+        f = prep.f_mask.shape[0]
+        return ExpertState(key=key, prep=prep, last_unseen=jnp.zeros(f, jnp.bool_),
+                           last_chosen=jnp.zeros(cfg.n_nodes, jnp.bool_))
+
+    def act(es: ExpertState, state):
+        prep = es.prep
+        g = state.graph
+        h, w = state.belief.shape
+        key, k_try, k_tour = jax.random.split(es.key, 3)
+        seen_free = state.belief[prep.f_cells[:, 1], prep.f_cells[:, 0]] == FREE
+        by_visited = jnp.any(prep.obs_sees & state.visited[prep.obs_node], axis=1)
+        unseen = prep.f_mask & ~seen_free & ~by_visited
+        robot = g.robot
+        reach = prep.apsp[robot] < INF
+        candidate = prep.valid & reach & (jnp.arange(cfg.n_nodes) != robot)
+        same = jnp.all(unseen == es.last_unseen)
+        uncovered = pack_bits(unseen)
+        covers = jax.vmap(lambda k: bitset_cover(k, prep.cover_bits, uncovered, candidate, v))(
+            jax.random.split(k_try, tries))
+        covers = jnp.where(same, jnp.broadcast_to(es.last_chosen, covers.shape), covers)
+
+        def tour(chosen, k):
+            (slots,) = jnp.nonzero(chosen, size=v, fill_value=0)
+            active = jnp.arange(v) < chosen.sum()
+            d = prep.apsp[slots][:, slots]
+            order, cost = solve_open_tour(prep.apsp[robot, slots], d, active, tour_iters, restarts, k)
+            first = jnp.where(order[0] >= 0, slots[jnp.maximum(order[0], 0)], -1)
+            return first, jnp.where(active.any(), cost, INF)
+
+        firsts, costs = jax.vmap(tour)(covers, jax.random.split(k_tour, tries))
+        best = jnp.argmin(costs)
+        target = firsts[best]
+        # one hop along a shortest ground-truth path that is also an edge the robot sees
+        nb = nbr_t[robot]
+        via = jnp.where(g.edges[robot] & (nb != robot), length_t + prep.apsp[nb, jnp.maximum(target, 0)], INF)
+        k = jnp.argmin(via)
+        has = (target >= 0) & (via[k] < INF)
+        fb_hop, _, fb_plan = nearest_act((), state)
+        hop = jnp.where(has, nb[k], fb_hop)
+        plan = jnp.full(fb_plan.shape, -1, jnp.int32).at[0].set(hop)
+        plan = plan.at[1].set(jnp.where(has, target, -1))
+        plan = jnp.where(has, plan, fb_plan)
+        new = ExpertState(key=key, prep=prep, last_unseen=unseen, last_chosen=covers[best])
+        return hop.astype(jnp.int32), new, plan
+
+    return Planner("optimal", init, act,
+                   description=f"ground-truth set cover ({tries} tries) + open TSP (JAX), Algorithm 1")
+
+
+register("optimal")(lambda cfg, **kw: make_expert(cfg, **kw))

@@ -1,0 +1,67 @@
+"""The ground-truth planner and demonstration generation on tiny maps."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dare_jax.data.corpus import CorpusReader, corpus_info
+from dare_jax.data.demos import generate
+from dare_jax.env.rollout import rollout
+from dare_jax.evaluation.harness import episode_keys
+from dare_jax.graph import lattice
+from dare_jax.planners import get_planner
+from dare_jax.planners.expert import floyd_warshall, prepare
+from tests.helpers import TINY, tiny_maps
+
+
+def test_floyd_warshall_matches_bellman_ford():
+    from dare_jax.graph.graph import distances_from
+
+    free, start = tiny_maps(1)
+    prep = jax.jit(lambda f, s: prepare(f, s, TINY))(jnp.asarray(free[0]), jnp.asarray(start[0]))
+    src = jnp.arange(TINY.n_nodes)
+    bf = distances_from(prep.edges, src, TINY)
+    v = np.asarray(prep.valid)
+    np.testing.assert_allclose(np.asarray(prep.apsp)[v][:, v], np.asarray(bf)[v][:, v], rtol=1e-5)
+    assert (np.asarray(prep.apsp)[~v] >= 1e8).all()
+    assert not bool(prep.overflow)
+    # every node observes only real frontier cells, and frontier cells are free cells next to a wall
+    cells = np.asarray(prep.f_cells)[np.asarray(prep.f_mask)]
+    assert free[0][cells[:, 1], cells[:, 0]].all()
+
+
+def test_expert_beats_nearest_on_tiny_maps():
+    free, start = tiny_maps(4)
+    keys = episode_keys(0, 4)
+    res = {}
+    for name in ("optimal", "nearest"):
+        st, tr = rollout(get_planner(name, TINY), keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+        assert bool(st.done.all()) and int(st.refused.sum()) == 0, name
+        res[name] = np.asarray(st.distance)
+    assert res["optimal"].mean() < res["nearest"].mean()
+
+
+def test_demos_generate_resume_and_read(tmp_path):
+    cfg = TINY
+    out = tmp_path / "corpus"
+    r1 = generate("generated:3:0", 4, 0, out, cfg, shard="0/2", batch=2, shard_episodes=1)
+    assert r1["kept"] + r1["failed"] == 2
+    again = generate("generated:3:0", 4, 0, out, cfg, shard="0/2", batch=2, shard_episodes=1)
+    assert again["episodes_run"] == 0  # resumed: nothing to redo
+    info = corpus_info([out])
+    assert info["episodes"] == r1["kept"]
+    reader = CorpusReader([out], cfg, split="all")
+    batch = next(reader.batches(4, epochs=1, shuffle=False))
+    assert batch["node_features"].shape == (4, 2, cfg.n_nodes, 5)
+    assert batch["actions"].shape == (4, 8, 10)
+    # hops are lattice neighbours reachable through edges
+    nbr = lattice.neighbour_table(cfg)[0]
+    for e in reader.episodes:
+        ep = reader.read_episode(e["index"])
+        for t in range(int(ep["steps"]) - 1):
+            assert nbr[ep["robot"][t], ep["action"][t]] == ep["robot"][t + 1]
