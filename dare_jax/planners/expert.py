@@ -54,6 +54,7 @@ class ExpertState:
     prep: MapPrep
     last_unseen: jax.Array  # bool[F] remaining frontier set at the last set cover
     last_chosen: jax.Array  # bool[N] viewpoints chosen then
+    last_target: jax.Array  # int32 viewpoint the robot was heading for (-1 none)
 
 
 def floyd_warshall(edges: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -153,7 +154,7 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         prep = prepare(state.free_gt, state.start, cfg, max_cells)
         f = prep.f_mask.shape[0]
         return ExpertState(key=key, prep=prep, last_unseen=jnp.zeros(f, jnp.bool_),
-                           last_chosen=jnp.zeros(cfg.n_nodes, jnp.bool_))
+                           last_chosen=jnp.zeros(cfg.n_nodes, jnp.bool_), last_target=jnp.int32(-1))
 
     def act(es: ExpertState, state):
         prep = es.prep
@@ -182,7 +183,13 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
 
         firsts, costs = jax.vmap(tour)(covers, jax.random.split(k_tour, tries))
         best = jnp.argmin(costs)
-        target = firsts[best]
+        # Nothing new seen since the last step: keep heading for the last target while it
+        # still covers something (re-solving from the next node can flip the tour's first
+        # viewpoint back and forth between two nodes forever).
+        lt = jnp.maximum(es.last_target, 0)
+        keep = same & (es.last_target >= 0) & (es.last_target != robot) & candidate[lt] \
+            & (jax.lax.population_count(prep.cover_bits[lt] & uncovered).sum() > 0)
+        target = jnp.where(keep, es.last_target, firsts[best])
         # one hop along a shortest ground-truth path that is also an edge the robot sees
         nb = nbr_t[robot]
         via = jnp.where(g.edges[robot] & (nb != robot), length_t + prep.apsp[nb, jnp.maximum(target, 0)], INF)
@@ -193,7 +200,8 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         plan = jnp.full(fb_plan.shape, -1, jnp.int32).at[0].set(hop)
         plan = plan.at[1].set(jnp.where(has, target, -1))
         plan = jnp.where(has, plan, fb_plan)
-        new = ExpertState(key=key, prep=prep, last_unseen=unseen, last_chosen=covers[best])
+        new = ExpertState(key=key, prep=prep, last_unseen=unseen, last_chosen=covers[best],
+                          last_target=jnp.where(has, target, -1).astype(jnp.int32))
         return hop.astype(jnp.int32), new, plan
 
     return Planner("optimal", init, act,

@@ -1,0 +1,37 @@
+"""Join evaluation runs on the same maps into one results.json / table.md / chart.
+
+    .venv/bin/python experiments/combine_results.py OUT RUN_A/results.json RUN_B/results.json ...
+
+Planners of later files replace those of earlier ones; runs must share maps and seed.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dare_jax.evaluation import report  # noqa: E402
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) < 3:
+        raise SystemExit(__doc__)
+    out, files = Path(argv[1]), [Path(a) for a in argv[2:]]
+    runs = [json.loads(f.read_text()) for f in files]
+    base = runs[0]
+    key = lambda r: (r["config"]["maps"], r["config"]["n_maps"], r["config"]["seed"], r["config"]["max_steps"])  # noqa: E731
+    for f, r in zip(files[1:], runs[1:]):
+        if key(r) != key(base):
+            raise SystemExit(f"{f}: different maps/seed/step cap than {files[0]}: {key(r)} vs {key(base)}")
+        base["planners"].update(r["planners"])
+    base["config"]["combined_from"] = [str(f) for f in files]
+    out.mkdir(parents=True, exist_ok=True)
+    report.finish(base, out)
+    print((out / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main(sys.argv)
