@@ -39,7 +39,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
 
 
 def demo(out: Path = Path("outputs/demo"), n_maps: int = 8, seed: int = 0,
-         planners: str = "nearest,utility") -> None:
+         planners: str = "nearest,utility,optimal") -> None:
     """The main job on an embedded default: generated maps, batched exploration, table, PNG, GIF."""
     from dare_jax.cli import _setup_jax
 
