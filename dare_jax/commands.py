@@ -54,17 +54,34 @@ BENCH: dict = {}
 
 
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
-          shard: str | None = None, batch: int = 16, max_steps: int = 256, random_start: bool = True,
-          shard_episodes: int = 64, limit_maps: int | None = None) -> None:
-    """Generate (or resume) a demonstration corpus with the ground-truth planner."""
+          shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = 256,
+          random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None) -> None:
+    """Generate (or resume) a demonstration corpus with the ground-truth planner.
+
+    ``--workers W`` runs W single-threaded processes on the shards i/W of the episode range
+    (each a resumable corpus under OUT.parts/), then merges them into OUT.
+    """
+    if episodes <= 0:
+        raise DareError(f"--episodes must be positive, got {episodes}")
+    if workers > 1:
+        if shard is not None:
+            raise DareError("--workers and --shard cannot be combined: run one --shard per machine, "
+                            "or --workers on one machine")
+        from dare_jax.data.demos import run_workers
+
+        args = ["--maps", maps, "--episodes", str(episodes), "--seed", str(seed), "--batch", str(batch),
+                "--max-steps", str(max_steps), "--shard-episodes", str(shard_episodes),
+                "--random-start" if random_start else "--no-random-start"]
+        if limit_maps is not None:
+            args += ["--limit-maps", str(limit_maps)]
+        print(json.dumps(run_workers(args, Path(out), workers)))
+        return
     from dare_jax.cli import _setup_jax
 
     _setup_jax()
     from dare_jax.config import EnvConfig
     from dare_jax.data.demos import generate
 
-    if episodes <= 0:
-        raise DareError(f"--episodes must be positive, got {episodes}")
     res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps), shard=shard, batch=batch,
                    random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps)
     print(json.dumps(res))

@@ -65,3 +65,19 @@ def test_demos_generate_resume_and_read(tmp_path):
         ep = reader.read_episode(e["index"])
         for t in range(int(ep["steps"]) - 1):
             assert nbr[ep["robot"][t], ep["action"][t]] == ep["robot"][t + 1]
+
+
+def test_demos_workers_merge(tmp_path, capsys):
+    from dare_jax.cli import main
+
+    out = tmp_path / "c"
+    args = ["demos", "--maps", "generated:2:0", "--episodes", "2", "--seed", "0", "--out", str(out),
+            "--workers", "2", "--batch", "1", "--max-steps", "6", "--no-random-start"]
+    assert main(args) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert len(m["episodes"]) + len(m["failed"]) == 2  # both episodes accounted for, once
+    assert main(args) == 0  # rerun: parts resume (nothing to do), merge rebuilt
+    m2 = json.loads((out / "manifest.json").read_text())
+    assert len(m2["episodes"]) + len(m2["failed"]) == 2
+    assert main(args + ["--shard", "0/2"]) == 1  # --workers with --shard is refused
+    capsys.readouterr()

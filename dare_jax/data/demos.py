@@ -92,3 +92,37 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
     wall = time.perf_counter() - t0
     return {"out": str(out), "episodes_run": int(len(todo)), "kept": kept, "failed": failed, "steps": steps_total,
             "wall_s": round(wall, 2), "episodes_per_hour": round(3600 * len(todo) / wall, 1) if len(todo) else None}
+
+
+def run_workers(args: list[str], out: Path, workers: int) -> dict:
+    """Run ``dare-jax demos ARGS --shard i/W`` in W processes (one XLA thread each), each
+    into ``OUT.parts/part-i`` (resumable), then merge the parts into OUT (rebuilt from the
+    parts on every run, written beside it and renamed into place)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from dare_jax.data.corpus import merge_corpora
+
+    parts_dir = out.with_name(out.name + ".parts")
+    parts = [parts_dir / f"part-{i}" for i in range(workers)]
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                        " intra_op_parallelism_threads=1").strip()
+    t0 = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-m", "dare_jax", "demos", *args, "--shard", f"{i}/{workers}",
+                               "--out", str(p)], env=env) for i, p in enumerate(parts)]
+    codes = [p.wait() for p in procs]
+    bad = [f"part {i} (exit {c})" for i, c in enumerate(codes) if c != 0]
+    if bad:
+        raise DareError(f"demos workers failed: {', '.join(bad)}; rerun the same command to resume")
+    tmp = out.with_name(out.name + ".merging")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    merge_corpora(parts, tmp)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return {"out": str(out), "parts": [str(p) for p in parts], "workers": workers,
+            "wall_s": round(time.perf_counter() - t0, 2)}
