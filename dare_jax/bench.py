@@ -27,9 +27,12 @@ def state_bytes(state) -> int:
 
 
 def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:512:0",
-              seed: int = 0, cfg: EnvConfig | None = None) -> dict:
+              seed: int = 0, cfg: EnvConfig | None = None, warmup: int = 30) -> dict:
     """Throughput of the full env step: Nearest action, hop, lidar, frontiers, graph
-    (edges, utility, shortest paths, guidepost) and the DARE observation."""
+    (edges, utility, shortest paths, guidepost) and the DARE observation.
+
+    Timed from mid-episode states (``warmup`` Nearest steps first): early steps have
+    few nodes and frontier points and would flatter the figure."""
     cfg = cfg or EnvConfig()
     _, free, start = resolve_maps(maps, cfg, limit=max(batch_sizes))
 
@@ -58,6 +61,8 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
         t0 = time.perf_counter()
         compiled = run.lower(states).compile()
         compile_s = time.perf_counter() - t0
+        for _ in range(max(0, warmup) // steps):  # advance to mid-episode states
+            states, _ = compiled(states)
         jax.block_until_ready(compiled(states))  # warm
         t0 = time.perf_counter()
         out = compiled(states)
@@ -72,7 +77,7 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
             "device": jax.devices()[0].device_kind, "devices": len(jax.devices()),
         })
     return {"benchmark": "env", "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
-            "steps": steps, "maps": maps, "results": rows,
+            "steps": steps, "warmup_steps": (max(0, warmup) // steps) * steps, "maps": maps, "results": rows,
             "authors_reference": {"ms_per_step_one_core": 55.0, "steps_per_s_two_processes": 36.0}}
 
 
