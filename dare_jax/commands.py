@@ -55,7 +55,8 @@ BENCH: dict = {}
 
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
           shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = 256,
-          random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None) -> None:
+          random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None,
+          skip_maps: int = 0) -> None:
     """Generate (or resume) a demonstration corpus with the ground-truth planner.
 
     ``--workers W`` runs W single-threaded processes on the shards i/W of the episode range
@@ -74,6 +75,8 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
                 "--random-start" if random_start else "--no-random-start"]
         if limit_maps is not None:
             args += ["--limit-maps", str(limit_maps)]
+        if skip_maps:
+            args += ["--skip-maps", str(skip_maps)]
         print(json.dumps(run_workers(args, Path(out), workers)))
         return
     from dare_jax.cli import _setup_jax
@@ -83,7 +86,8 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
     from dare_jax.data.demos import generate
 
     res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps), shard=shard, batch=batch,
-                   random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps)
+                   random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps,
+                   skip_maps=skip_maps)
     print(json.dumps(res))
 
 

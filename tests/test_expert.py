@@ -81,3 +81,13 @@ def test_demos_workers_merge(tmp_path, capsys):
     assert len(m2["episodes"]) + len(m2["failed"]) == 2
     assert main(args + ["--shard", "0/2"]) == 1  # --workers with --shard is refused
     capsys.readouterr()
+
+
+def test_demos_skip_maps(tmp_path):
+    from dare_jax.errors import DareError
+
+    with pytest.raises(DareError, match="leaves none"):
+        generate("generated:2:0", 2, 0, tmp_path / "x", TINY, skip_maps=2)
+    r = generate("generated:3:0", 1, 0, tmp_path / "y", TINY, skip_maps=2, batch=1)
+    m = json.loads((tmp_path / "y" / "manifest.json").read_text())
+    assert [e["map"] for e in m["episodes"] + m["failed"]] == ["gen0_2"] and r["episodes_run"] == 1

@@ -48,10 +48,17 @@ def episode_setup(seed: int, indices: np.ndarray, free: np.ndarray, start: np.nd
 
 def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, shard: str | None = None,
              batch: int = 16, random_start: bool = True, shard_episodes: int = 64,
-             planner: str = "optimal", limit_maps: int | None = None) -> dict:
-    names, free, start = resolve_maps(maps, cfg, limit_maps)
+             planner: str = "optimal", limit_maps: int | None = None, skip_maps: int = 0) -> dict:
+    """``skip_maps``: leave out the first maps in string order (the first 100 DARE train
+    maps are the evaluation stand-in); ``limit_maps`` caps how many are used after that."""
+    names, free, start = resolve_maps(maps, cfg, None if limit_maps is None else skip_maps + limit_maps)
+    if skip_maps:
+        if skip_maps >= len(names):
+            raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
+        names, free, start = names[skip_maps:], free[skip_maps:], start[skip_maps:]
     rng = episode_range(episodes, shard)
     meta = {"producer": "dare_jax.data.demos", "planner": planner, "maps": maps, "n_maps": len(names),
+            "skip_maps": skip_maps,
             "episodes": episodes, "seed": seed, "shard": shard, "random_start": random_start,
             "max_steps": cfg.max_steps}
     writer = CorpusWriter(out, cfg, meta, shard_episodes, resume=True)
