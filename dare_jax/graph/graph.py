@@ -95,14 +95,12 @@ def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig):
     dist0 = jnp.full(n, INF).at[source].set(0.0)
 
     def relax(carry):
-        dist, _, _ = carry
-        cand = jnp.where(edges, _neighbour_values(dist, cfg, INF) + length, INF)
-        best = cand.min(axis=1)
+        dist, _ = carry
+        best = jnp.where(edges, _neighbour_values(dist, cfg, INF) + length, INF).min(axis=1)
         new = jnp.minimum(dist, best)
-        return new, cand, (new < dist - 1e-4).any()
+        return new, (new < dist - 1e-4).any()
 
-    dist, _, _ = jax.lax.while_loop(lambda c: c[2], relax,
-                                    (dist0, jnp.zeros((n, cfg.n_neighbours)), jnp.bool_(True)))
+    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
     # predecessor: the neighbour through which the distance is attained (never the self edge)
     not_self = jnp.arange(cfg.n_neighbours) != lattice.self_slot(cfg)
     cand = jnp.where(edges & not_self, _neighbour_values(dist, cfg, INF) + length, INF)
