@@ -18,7 +18,6 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from dare_jax.config import EnvConfig
 
 PLAN_LEN = 16  # planned-path slots kept per step for visualisation
 

@@ -9,7 +9,6 @@ Both replan every step and take one hop along the path.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from dare_jax.graph.graph import INF, nearest_with_utility

@@ -34,7 +34,6 @@ def make_nbvp(cfg: EnvConfig, lam: float = 0.1, tree_size: int = 48, tries: int 
               per_edge: bool = False) -> Planner:
     nbr_t = jnp.asarray(lattice.neighbour_table(cfg)[0])
     length_t = jnp.asarray(lattice.edge_lengths(cfg))
-    kk = cfg.n_neighbours
     m = tree_size
     tries = tries or 2 * tree_size
 

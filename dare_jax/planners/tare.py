@@ -12,7 +12,6 @@ along the graph path to its first viewpoint, then replans.
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp

@@ -71,7 +71,6 @@ def improve(tour: jax.Array, count: jax.Array, m: jax.Array, max_iters: int = 64
     move gains more than 1e-4 or ``max_iters`` moves."""
     n = tour.shape[0]
     pos = jnp.arange(n)
-    last = count + 1  # sentinel position
 
     def two_opt_best(t):
         i = pos[:, None]
