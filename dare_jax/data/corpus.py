@@ -914,6 +914,46 @@ class CorpusReader:
             "step": t.astype(np.int32),
         }
 
+    def batch_ids(self, batch_size: int, epochs: int | None = None, shuffle: bool = True, seed: int = 0,
+                  buffer_shards: int = 4, drop_last: bool = True) -> Iterator[np.ndarray]:
+        """The sample ids of the batches ``batches`` yields (same arguments), without
+        gathering them: skipping ahead (to resume training) costs no shard decoding once the
+        shards are verified (``verify()``)."""
+        if batch_size < 1:
+            raise DareError(f"batch_size must be >= 1, got {batch_size}")
+        buffer_shards = max(1, int(buffer_shards))
+        self._cap = max(self.cache_shards, buffer_shards + 1)
+        order_all = [s for s, (lo, hi) in enumerate(self._shard_range) if hi > lo]
+        pending = np.zeros(0, np.int64)
+        epoch = 0
+        while epochs is None or epoch < epochs:
+            rng = np.random.default_rng([seed, epoch])
+            order = rng.permutation(order_all) if shuffle else order_all
+            yielded = False
+            for g in range(0, len(order), buffer_shards):
+                group = [s for s in order[g:g + buffer_shards] if self._usable(int(s))]
+                ids = [np.arange(*self._shard_range[s]) for s in group]
+                pool = np.concatenate([pending] + ids)
+                if shuffle:
+                    pool = rng.permutation(pool)
+                full = len(pool) // batch_size * batch_size
+                for i in range(0, full, batch_size):
+                    yielded = True
+                    yield pool[i:i + batch_size]
+                pending = pool[full:]
+            epoch += 1
+            if not yielded and len(self) == 0:
+                raise DareError("every shard of the corpus is corrupt: no samples")
+        if len(pending) and not drop_last:
+            yield pending
+
+    def _usable(self, s: int) -> bool:
+        if s in self._bad:
+            return False
+        if s in self._verified:
+            return True
+        return self._shard(s) is not None
+
     def batches(self, batch_size: int, epochs: int | None = None, shuffle: bool = True, seed: int = 0,
                 buffer_shards: int = 4, drop_last: bool = True) -> Iterator[dict]:
         """Yield batches (dicts of NumPy arrays) lazily; the same seed gives the same batches.
@@ -928,33 +968,8 @@ class CorpusReader:
         epochs). ``epochs=None`` streams forever. ``shuffle=False`` keeps corpus order.
         The last partial batch is dropped unless ``drop_last=False``.
         """
-        if batch_size < 1:
-            raise DareError(f"batch_size must be >= 1, got {batch_size}")
-        buffer_shards = max(1, int(buffer_shards))
-        self._cap = max(self.cache_shards, buffer_shards + 1)
-        order_all = [s for s, (lo, hi) in enumerate(self._shard_range) if hi > lo]
-        pending = np.zeros(0, np.int64)
-        epoch = 0
-        while epochs is None or epoch < epochs:
-            rng = np.random.default_rng([seed, epoch])
-            order = rng.permutation(order_all) if shuffle else order_all
-            yielded = False
-            for g in range(0, len(order), buffer_shards):
-                group = [s for s in order[g:g + buffer_shards] if self._shard(int(s)) is not None]
-                ids = [np.arange(*self._shard_range[s]) for s in group]
-                pool = np.concatenate([pending] + ids)
-                if shuffle:
-                    pool = rng.permutation(pool)
-                full = len(pool) // batch_size * batch_size
-                for i in range(0, full, batch_size):
-                    yielded = True
-                    yield self._gather(pool[i:i + batch_size])
-                pending = pool[full:]
-            epoch += 1
-            if not yielded and len(self) == 0:
-                raise DareError("every shard of the corpus is corrupt: no samples")
-        if len(pending) and not drop_last:
-            yield self._gather(pending)
+        for ids in self.batch_ids(batch_size, epochs, shuffle, seed, buffer_shards, drop_last):
+            yield self._gather(ids)
 
     # -- episodes
     def read_episode(self, index: int) -> dict:

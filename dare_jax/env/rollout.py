@@ -33,8 +33,11 @@ def reset_batch(keys, free, start, cfg: EnvConfig):
     return jax.vmap(lambda k, f, s: E.reset(k, f, s, cfg))(keys, free, start)
 
 
-def _one_step(planner: Planner, cfg: EnvConfig, record_graph: bool, state, pstate):
-    target, pstate, plan = planner.act(pstate, state)
+def _one_step(planner: Planner, cfg: EnvConfig, record_graph: bool, params, state, pstate):
+    if planner.uses_params:
+        target, pstate, plan = planner.act(pstate, state, params)
+    else:
+        target, pstate, plan = planner.act(pstate, state)
     new, ok = E.step(state, target, cfg)
     graph = None
     if record_graph:
@@ -46,7 +49,6 @@ def _one_step(planner: Planner, cfg: EnvConfig, record_graph: bool, state, pstat
     return new, pstate, Trace(node=new.node, plan=plan, done=new.done, accepted=ok | state.done, graph=graph)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))
 def rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array,
             cfg: EnvConfig, n_steps: int, record: bool = False, record_graph: bool = False):
     """Run ``planner`` on a batch of maps for at most ``n_steps`` steps.
@@ -54,13 +56,28 @@ def rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array
     ``keys`` int PRNG keys [B] (one per episode: env and planner keys are split from it).
     Returns (final EnvState batch, Trace [n_steps, B] when ``record`` else None);
     ``record_graph`` (implies ``record``) also keeps each step's graph for demonstrations.
+    A learned planner's ``params`` travel as a traced argument (see ``planners.base``).
     """
+    if planner.uses_params and planner.params is None:
+        from dare_jax.errors import DareError
+
+        raise DareError(f"planner {planner.name!r} has no weights loaded")
+    return _rollout(planner, planner.params if planner.uses_params else None, keys, free, start, cfg, n_steps,
+                    record, record_graph)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))
+def _rollout(planner: Planner, params, keys: jax.Array, free: jax.Array, start: jax.Array,
+             cfg: EnvConfig, n_steps: int, record: bool = False, record_graph: bool = False):
     record = record or record_graph
     b = free.shape[0]
     k_env, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
     states = reset_batch(k_env, free, start, cfg)
-    pstates = jax.vmap(planner.init)(k_plan, states)
-    step = jax.vmap(functools.partial(_one_step, planner, cfg, record_graph))
+    if planner.uses_params:
+        pstates = jax.vmap(planner.init, in_axes=(0, 0, None))(k_plan, states, params)
+    else:
+        pstates = jax.vmap(planner.init)(k_plan, states)
+    step = jax.vmap(functools.partial(_one_step, planner, cfg, record_graph, params))
 
     if record:
         n, kk = cfg.n_nodes, cfg.n_neighbours

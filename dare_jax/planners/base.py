@@ -7,6 +7,11 @@ A planner is two pure functions on one environment (batched by ``jax.vmap``):
   robot's node; replanning every step, one hop per step), its new state, and the planned
   path as node slots ``int32[plan_len]`` padded with -1 (for plots and GIFs).
 
+A learned planner carries its weights in ``params`` (excluded from equality and hashing):
+its ``init``/``act`` then take them as a last argument, ``init(key, state, params)`` and
+``act(pstate, state, params)``, and the rollout passes them as a traced argument, so one
+compiled rollout serves every checkpoint of the same model config.
+
 ``dare_jax.env.rollout`` drives any planner over a batch of episodes with ``lax.scan``.
 """
 
@@ -29,6 +34,11 @@ class Planner:
     act: Callable[[Any, Any], tuple[jax.Array, Any, jax.Array]]
     plan_len: int = PLAN_LEN
     description: str = ""
+    params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
+    uses_params: bool = False
+
+    def with_params(self, params) -> "Planner":
+        return dataclasses.replace(self, params=params)
 
 
 def path_to(pred: jax.Array, target: jax.Array, root: jax.Array, plan_len: int) -> jax.Array:

@@ -1,0 +1,128 @@
+"""Model configurations (SPEC "DARE policy"): ``paper``, ``cpu`` and ``test``.
+
+Plain frozen dataclasses of ints and floats (NumPy-free even), so a config round-trips
+through JSON in a run folder, a checkpoint or an exported weight file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from dare_jax.errors import DareError
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    # graph encoder (SPEC: d = 256, 6 layers, 4 heads, FFN 512, one cross-attention layer)
+    node_dim: int = 5
+    d_model: int = 256
+    enc_layers: int = 6
+    enc_heads: int = 4
+    enc_ffn: int = 512
+    # noise model (Chi et al.'s transformer for diffusion)
+    noise_d: int = 256
+    noise_layers: int = 8
+    noise_heads: int = 4
+    noise_ffn: int = 1024
+    cond_hidden: int = 1024  # condition MLP 256 -> 1024 (Mish) -> 256
+    dropout: float = 0.3  # attention / residual / FFN dropout of the noise model
+    emb_dropout: float = 0.0  # on the action and condition embeddings
+    # horizons and actions
+    obs_horizon: int = 2  # To
+    pred_horizon: int = 8  # Tp
+    action_dim: int = 10  # two 5-way one-hots
+    # diffusion
+    diffusion_steps: int = 100  # K
+    ddim_steps: int = 10
+
+    def __post_init__(self):
+        for name in ("d_model", "enc_heads", "noise_d", "noise_heads", "enc_layers", "noise_layers",
+                     "obs_horizon", "pred_horizon", "action_dim", "diffusion_steps", "ddim_steps"):
+            if getattr(self, name) <= 0:
+                raise DareError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.d_model % self.enc_heads or self.noise_d % self.noise_heads:
+            raise DareError("ModelConfig: d_model / noise_d must be divisible by their head counts")
+        if self.action_dim % 2 or (self.action_dim // 2) % 2 == 0:
+            raise DareError(f"ModelConfig.action_dim must be 2 * (2r + 1), got {self.action_dim}")
+        if not 0 <= self.dropout < 1 or not 0 <= self.emb_dropout < 1:
+            raise DareError("ModelConfig: dropout rates must lie in [0, 1)")
+        if self.ddim_steps > self.diffusion_steps:
+            raise DareError("ModelConfig.ddim_steps cannot exceed diffusion_steps")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise DareError(f"unknown model config fields {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 256
+    steps: int = 150_000
+    lr: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.95
+    weight_decay: float = 1e-3
+    warmup_steps: int = 2000
+    grad_clip: float = 0.0  # global-norm clip; 0 = off (the authors do not clip)
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    val_fraction: float = 0.05  # episodes held out for validation
+    val_every: int = 1000
+    val_batches: int = 8
+    rollout_every: int = 5000  # closed-loop check: the EMA policy drives a few episodes
+    rollout_episodes: int = 8
+    ckpt_every: int = 1000
+    keep_best: int = 3
+    log_every: int = 50
+    node_bucket: int = 256  # packed node capacity is rounded up to a multiple of this
+
+    def __post_init__(self):
+        for name in ("batch_size", "steps", "val_every", "ckpt_every", "log_every", "node_bucket",
+                     "keep_best", "val_batches"):
+            if getattr(self, name) <= 0:
+                raise DareError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise DareError(f"TrainConfig.lr must be positive, got {self.lr}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise DareError(f"unknown train config fields {sorted(unknown)}")
+        return cls(**d)
+
+
+PRESETS: dict[str, tuple[ModelConfig, TrainConfig]] = {
+    # the SPEC's sizes (~12.8 M parameters), the authors' optimiser settings
+    "paper": (ModelConfig(), TrainConfig()),
+    # half the width, fewer layers: ~1/8 of the FLOPs per sample, so a few hours on 2 cores
+    # see ~10 epochs of a 4000-episode corpus (what it gives up: capacity, see README)
+    "cpu": (ModelConfig(d_model=128, enc_layers=4, enc_heads=4, enc_ffn=256, noise_d=128, noise_layers=4,
+                        noise_heads=4, noise_ffn=512, cond_hidden=512, dropout=0.1),
+            TrainConfig(batch_size=64, steps=60_000, lr=3e-4, warmup_steps=1000, grad_clip=1.0,
+                        val_every=1000, rollout_every=5000, ckpt_every=500, node_bucket=512)),
+    # tiny, for the test suite
+    "test": (ModelConfig(d_model=32, enc_layers=2, enc_heads=2, enc_ffn=64, noise_d=32, noise_layers=2,
+                         noise_heads=2, noise_ffn=64, cond_hidden=64, dropout=0.1, diffusion_steps=20,
+                         ddim_steps=5),
+             TrainConfig(batch_size=8, steps=20, lr=1e-3, warmup_steps=5, val_every=10, val_batches=2,
+                         rollout_every=10, rollout_episodes=2, ckpt_every=5, keep_best=2, log_every=5,
+                         node_bucket=64)),
+}
+
+
+def preset(name: str) -> tuple[ModelConfig, TrainConfig]:
+    if name not in PRESETS:
+        raise DareError(f"unknown config {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]

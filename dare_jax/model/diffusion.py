@@ -1,0 +1,83 @@
+"""Samplers over the shared schedule: DDPM (the authors') and DDIM, as ``lax.scan``s.
+
+Both follow diffusers' schedulers with epsilon prediction and the predicted clean sample
+clipped to [-1, 1]: DDPM with the "fixed_small" variance, DDIM (eta = 0 by default) with
+"leading" timestep spacing and alpha_prod = 1 past the last step. Pure functions of
+``(eps_fn, key, shape)``; ``eps_fn(x, k)`` predicts the noise for a batch at step ``k``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from dare_jax.model.schedule import cosine_schedule, ddim_timesteps
+
+
+def _x0(x, eps, a_t, clip):
+    x0 = (x - jnp.sqrt(1 - a_t) * eps) / jnp.sqrt(a_t)
+    return jnp.clip(x0, -1.0, 1.0) if clip else x0
+
+
+def ddpm_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, clip: bool = True) -> jax.Array:
+    s = cosine_schedule(k_steps)
+    ac = jnp.asarray(s["alphas_cumprod"])
+    k0, key = jax.random.split(key)
+    x = jax.random.normal(k0, shape, jnp.float32)
+    ts = jnp.arange(k_steps - 1, -1, -1, dtype=jnp.int32)
+    keys = jax.random.split(key, k_steps)
+
+    def body(x, inp):
+        t, kk = inp
+        eps = eps_fn(x, t)
+        a_t = ac[t]
+        a_prev = jnp.where(t > 0, ac[jnp.maximum(t - 1, 0)], 1.0)
+        cur_a = a_t / a_prev
+        cur_b = 1 - cur_a
+        x0 = _x0(x, eps, a_t, clip)
+        mean = (jnp.sqrt(a_prev) * cur_b / (1 - a_t)) * x0 + (jnp.sqrt(cur_a) * (1 - a_prev) / (1 - a_t)) * x
+        var = jnp.maximum((1 - a_prev) / (1 - a_t) * cur_b, 1e-20)
+        noise = jax.random.normal(kk, shape, jnp.float32)
+        return mean + jnp.where(t > 0, jnp.sqrt(var), 0.0) * noise, None
+
+    x, _ = jax.lax.scan(body, x, (ts, keys))
+    return x
+
+
+def ddim_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, steps: int, clip: bool = True,
+                eta: float = 0.0) -> jax.Array:
+    s = cosine_schedule(k_steps)
+    ac = jnp.asarray(s["alphas_cumprod"])
+    ts = ddim_timesteps(k_steps, steps)
+    ratio = k_steps // steps
+    k0, key = jax.random.split(key)
+    x = jax.random.normal(k0, shape, jnp.float32)
+    keys = jax.random.split(key, steps)
+
+    def body(x, inp):
+        t, kk = inp
+        eps = eps_fn(x, t)
+        a_t = ac[t]
+        prev = t - ratio
+        a_prev = jnp.where(prev >= 0, ac[jnp.maximum(prev, 0)], 1.0)
+        x0 = _x0(x, eps, a_t, clip)
+        var = (1 - a_prev) / (1 - a_t) * (1 - a_t / a_prev)
+        std = eta * jnp.sqrt(var)
+        x = jnp.sqrt(a_prev) * x0 + jnp.sqrt(jnp.maximum(1 - a_prev - std ** 2, 0.0)) * eps
+        if eta > 0:
+            x = x + std * jax.random.normal(kk, shape, jnp.float32)
+        return x, None
+
+    x, _ = jax.lax.scan(body, x, (jnp.asarray(ts), keys))
+    return x
+
+
+def sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, method: str = "ddim", steps: int = 10,
+           clip: bool = True) -> jax.Array:
+    if method == "ddpm":
+        return ddpm_sample(eps_fn, key, shape, k_steps, clip)
+    if method == "ddim":
+        return ddim_sample(eps_fn, key, shape, k_steps, steps, clip)
+    raise ValueError(f"unknown sampler {method!r} (ddpm or ddim)")

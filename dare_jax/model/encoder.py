@@ -1,0 +1,51 @@
+"""The graph encoder (SPEC "DARE policy"; ARiADNE's encoder/decoder layers).
+
+Linear node embedding to d; ``enc_layers`` pre-norm layers of neighbour attention + FFN
+(ReLU); one pre-norm cross-attention layer with each graph's robot node as the query over
+all its nodes (query and memory share that layer's first LayerNorm, as ARiADNE's decoder
+layer does), then its FFN: the robot belief feature, one d-vector per graph.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.graph_batch import FlatGraph
+from dare_jax.model.layers import NeighbourAttention, RobotAttention
+
+
+class FFN(nn.Module):
+    d: int
+    hidden: int
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.d, name="fc2")(nn.relu(nn.Dense(self.hidden, name="fc1")(x)))
+
+
+class EncoderLayer(nn.Module):
+    d: int
+    heads: int
+    ffn: int
+
+    @nn.compact
+    def __call__(self, h, nbr, edge):
+        h = h + NeighbourAttention(self.d, self.heads, name="attn")(nn.LayerNorm(name="norm1")(h), nbr, edge)
+        return h + FFN(self.d, self.ffn, name="ffn")(nn.LayerNorm(name="norm2")(h))
+
+
+class GraphEncoder(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, g: FlatGraph) -> jnp.ndarray:
+        c = self.cfg
+        h = nn.Dense(c.d_model, name="embed")(g.feats)
+        for i in range(c.enc_layers):
+            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, name=f"layer{i}")(h, g.nbr, g.edge)
+        norm = nn.LayerNorm(name="cross_norm1")
+        r = h[g.robot]  # [G, d]
+        r = r + RobotAttention(c.d_model, c.enc_heads, name="cross_attn")(norm(r), norm(h), g.graph, g.valid)
+        return r + FFN(c.d_model, c.enc_ffn, name="cross_ffn")(nn.LayerNorm(name="cross_norm2")(r))

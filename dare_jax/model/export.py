@@ -1,0 +1,60 @@
+"""JAX side of the weight files: export a training run, load weights for the JAX planner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dare_jax.config import EnvConfig
+from dare_jax.errors import DareError
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.schedule import cosine_schedule
+from dare_jax.onboard.weights import WeightsError, flatten, read_weights, unflatten, write_weights
+
+# EnvConfig fields the policy's inputs depend on: a mismatch makes the weights meaningless
+GRAPH_FIELDS = ("neighbour_radius",)
+
+
+def schedule_record(mc: ModelConfig) -> dict:
+    s = cosine_schedule(mc.diffusion_steps)
+    return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
+            "alphas_cumprod": s["alphas_cumprod"].tolist()}
+
+
+def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None) -> Path:
+    arrays = flatten(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params)))
+    return write_weights(out, arrays, mc.to_dict(), cfg.to_dict(), schedule_record(mc), meta)
+
+
+def _to_dict(tree):
+    if hasattr(tree, "items"):
+        return {k: _to_dict(v) for k, v in tree.items()}
+    return tree
+
+
+def load_weights(path, cfg: EnvConfig | None = None) -> tuple[ModelConfig, dict, dict]:
+    """(ModelConfig, params as jnp arrays, manifest) from an ``.npz`` or a RUN folder."""
+    p = Path(path)
+    if p.is_dir():
+        from dare_jax.train.checkpoints import load_run_params
+
+        return load_run_params(p, cfg)
+    try:
+        arrays, manifest = read_weights(p)
+    except WeightsError as e:
+        raise DareError(str(e)) from None
+    mc = ModelConfig.from_dict(manifest["model"])
+    check_graph(manifest["graph"], cfg, str(p))
+    return mc, jax.tree_util.tree_map(jnp.asarray, unflatten(arrays)), manifest
+
+
+def check_graph(trained: dict, cfg: EnvConfig | None, where: str) -> None:
+    if cfg is None:
+        return
+    have = cfg.to_dict()
+    for f in GRAPH_FIELDS:
+        if trained.get(f) != have.get(f):
+            raise DareError(f"{where}: trained with {f}={trained.get(f)}, the environment has {have.get(f)}")

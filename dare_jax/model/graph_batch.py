@@ -1,0 +1,129 @@
+"""Graphs as one flat node array: the encoder's input.
+
+A ``FlatGraph`` holds C node rows of one or many graphs. Row c has features, a neighbour
+table ``nbr[c, k]`` (the row of its lattice neighbour k, or C when that neighbour is not a
+row: a zero row is appended there), ``edge[c, k]`` (neighbour k is a graph edge),
+``graph[c]`` (which graph the row belongs to) and ``valid[c]``. ``robot[g]`` is the row of
+graph g's robot node.
+
+Two layouts produce it:
+
+* ``pack`` (NumPy, training): the valid nodes of a batch of graphs, concatenated, padded
+  to a capacity rounded up to a bucket. Compute then scales with the nodes that exist
+  (~180 of the 625 lattice slots on average on DARE maps), not with the padding;
+* ``lattice_graph`` (JAX, inside rollouts): one graph's N lattice slots as rows, invalid
+  slots included (their edges are all False, so they never reach a valid node).
+
+Both keep the lattice's neighbour symmetry: ``nbr[nbr[m, j], K-1-j] == m`` whenever
+``nbr[m, j] < C``, which lets the neighbour gather transpose itself as another gather
+(``layers.neighbour_gather``) instead of a scatter.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from dare_jax.config import EnvConfig
+from dare_jax.errors import DareError
+from dare_jax.graph import lattice
+
+
+@struct.dataclass
+class FlatGraph:
+    feats: jax.Array  # float32[C, F]
+    nbr: jax.Array  # int32[C, K] row of neighbour k, C = none
+    edge: jax.Array  # bool[C, K]
+    graph: jax.Array  # int32[C] graph of each row (0 on padding rows)
+    valid: jax.Array  # bool[C]
+    robot: jax.Array  # int32[G] row of each graph's robot node
+
+    @property
+    def n_graphs(self) -> int:
+        return self.robot.shape[-1]
+
+
+def _lattice_nbr(cfg: EnvConfig) -> np.ndarray:
+    nbr, inside = lattice.neighbour_table(cfg)
+    return np.where(inside, nbr, -1).astype(np.int64)
+
+
+def capacity_for(n_rows: int, bucket: int) -> int:
+    return max(bucket, -(-int(n_rows) // bucket) * bucket)
+
+
+def pack(node_features: np.ndarray, node_mask: np.ndarray, edge_mask: np.ndarray, robot: np.ndarray,
+         cfg: EnvConfig, capacity: int | None = None, bucket: int = 256) -> dict:
+    """Pack G lattice-layout graphs (leading axes flattened) into one flat graph (NumPy dict).
+
+    ``node_features [..., N, F]``, ``node_mask [..., N]``, ``edge_mask [..., N, K]``,
+    ``robot [...]``; graphs are numbered in C order of the leading axes. ``capacity``
+    (rows) defaults to the node count rounded up to ``bucket``; a batch with more nodes
+    than a given capacity is an error.
+    """
+    n, kk = cfg.n_nodes, cfg.n_neighbours
+    feats = np.asarray(node_features, np.float32).reshape(-1, n, node_features.shape[-1])
+    mask = np.asarray(node_mask, bool).reshape(-1, n)
+    edges = np.asarray(edge_mask, bool).reshape(-1, n, kk)
+    rob = np.asarray(robot, np.int64).reshape(-1)
+    g = mask.shape[0]
+    if rob.shape[0] != g or feats.shape[0] != g or edges.shape[0] != g:
+        raise DareError(f"pack: inconsistent graph counts {feats.shape[0]}, {g}, {edges.shape[0]}, {rob.shape[0]}")
+    if not mask[np.arange(g), rob].all():
+        bad = int(np.nonzero(~mask[np.arange(g), rob])[0][0])
+        raise DareError(f"pack: graph {bad}: the robot's slot {rob[bad]} is not a valid node")
+    total = int(mask.sum())
+    cap = capacity_for(total, bucket) if capacity is None else int(capacity)
+    if total > cap:
+        raise DareError(f"pack: {total} nodes do not fit the capacity of {cap} rows")
+    row_of = np.full((g, n), cap, np.int64)
+    gi, si = np.nonzero(mask)  # C order: graph by graph, slots ascending
+    row_of[gi, si] = np.arange(total)
+    lat = _lattice_nbr(cfg)  # [N, K], -1 off the lattice
+    nb_slot = lat[si]  # [total, K]
+    nb_row = np.where(nb_slot >= 0, row_of[gi[:, None], np.maximum(nb_slot, 0)], cap)
+    out_feats = np.zeros((cap, feats.shape[-1]), np.float32)
+    out_feats[:total] = feats[gi, si]
+    out_nbr = np.full((cap, kk), cap, np.int32)
+    out_nbr[:total] = nb_row
+    out_edge = np.zeros((cap, kk), bool)
+    out_edge[:total] = edges[gi, si] & (nb_row < cap)
+    graph = np.zeros(cap, np.int32)
+    graph[:total] = gi
+    valid = np.zeros(cap, bool)
+    valid[:total] = True
+    return {"feats": out_feats, "nbr": out_nbr, "edge": out_edge, "graph": graph, "valid": valid,
+            "robot": row_of[np.arange(g), rob].astype(np.int32)}
+
+
+def stack_packs(packs: list[dict]) -> dict:
+    """Stack equal-capacity packs along a new leading (device) axis."""
+    caps = {p["feats"].shape[0] for p in packs}
+    if len(caps) != 1:
+        raise DareError(f"stack_packs: capacities differ {sorted(caps)}")
+    return {k: np.stack([p[k] for p in packs]) for k in packs[0]}
+
+
+def as_flat_graph(d: dict) -> FlatGraph:
+    return FlatGraph(**{k: jnp.asarray(v) for k, v in d.items()})
+
+
+def lattice_graph(node_features: jax.Array, node_mask: jax.Array, edge_mask: jax.Array, robot: jax.Array,
+                  cfg: EnvConfig) -> FlatGraph:
+    """One graph in the lattice layout (JAX, traceable): rows are the N slots."""
+    n = cfg.n_nodes
+    lat = _lattice_nbr(cfg)
+    nbr = jnp.asarray(np.where(lat >= 0, lat, n).astype(np.int32))
+    return FlatGraph(feats=node_features.astype(jnp.float32), nbr=nbr, edge=edge_mask & node_mask[:, None],
+                     graph=jnp.zeros(n, jnp.int32), valid=node_mask,
+                     robot=jnp.reshape(robot, (1,)).astype(jnp.int32))
+
+
+def check_symmetric(nbr: np.ndarray) -> bool:
+    """True when ``nbr[nbr[m, j], K-1-j] == m`` for every real neighbour (see module doc)."""
+    nbr = np.asarray(nbr)
+    c, kk = nbr.shape
+    m, j = np.nonzero(nbr < c)
+    return bool(np.all(nbr[nbr[m, j], kk - 1 - j] == m))

@@ -1,0 +1,63 @@
+"""The DARE policy module: encoder + noise model, and the training loss.
+
+Params are one pytree ``{"encoder": ..., "noise": ...}``; ``encode`` maps a FlatGraph to
+belief features [G, d], ``predict_noise`` runs the noise model.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.encoder import GraphEncoder
+from dare_jax.model.graph_batch import FlatGraph
+from dare_jax.model.noise import NoiseModel
+from dare_jax.model.schedule import cosine_schedule
+
+
+class DarePolicy(nn.Module):
+    cfg: ModelConfig
+
+    def setup(self):
+        self.encoder = GraphEncoder(self.cfg)
+        self.noise = NoiseModel(self.cfg)
+
+    def encode(self, g: FlatGraph):
+        return self.encoder(g)
+
+    def predict_noise(self, x, k, cond, train: bool = False):
+        return self.noise(x, k, cond, train)
+
+    def __call__(self, g: FlatGraph, x, k, train: bool = False):
+        feats = self.encode(g)
+        cond = feats.reshape(-1, self.cfg.obs_horizon, feats.shape[-1])
+        return self.predict_noise(x, k, cond, train)
+
+
+def init_params(cfg: ModelConfig, key: jax.Array, g: FlatGraph) -> dict:
+    """Parameters from a sample FlatGraph whose graph count is a multiple of To."""
+    b = g.n_graphs // cfg.obs_horizon
+    x = jnp.zeros((b, cfg.pred_horizon, cfg.action_dim), jnp.float32)
+    return DarePolicy(cfg).init({"params": key}, g, x, jnp.zeros(b, jnp.int32))["params"]
+
+
+def count_params(params) -> int:
+    return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
+
+
+def diffusion_loss(cfg: ModelConfig, params, g: FlatGraph, actions: jax.Array, key: jax.Array,
+                   train: bool = True) -> jax.Array:
+    """epsilon-prediction MSE over all action tokens (SPEC): actions float[B, Tp, A] in [-1, 1]."""
+    sched = cosine_schedule(cfg.diffusion_steps)
+    ac = jnp.asarray(sched["alphas_cumprod"])
+    b = actions.shape[0]
+    k_t, k_n, k_d = jax.random.split(key, 3)
+    k = jax.random.randint(k_t, (b,), 0, cfg.diffusion_steps)
+    eps = jax.random.normal(k_n, actions.shape, actions.dtype)
+    a = ac[k][:, None, None]
+    x = jnp.sqrt(a) * actions + jnp.sqrt(1 - a) * eps
+    pred = DarePolicy(cfg).apply({"params": params}, g, x, k, train, rngs={"dropout": k_d})
+    return jnp.mean((pred - eps) ** 2)

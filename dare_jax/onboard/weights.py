@@ -1,0 +1,126 @@
+"""Exported DARE weights: one ``.npz`` of named float32 arrays plus a JSON manifest (NumPy only).
+
+Layout: every parameter under its Flax path joined by "/" (``encoder/layer0/attn/query/kernel``),
+and ``__manifest__``: the UTF-8 JSON manifest as a uint8 array::
+
+    format          "dare_jax.weights"
+    version         FORMAT_VERSION
+    model           ModelConfig fields
+    graph           the EnvConfig the policy was trained on (cell size, node resolution, ...)
+    schedule        {"kind": "squaredcos_cap_v2", "steps": K, "alphas_cumprod": [...]}
+    actions         how the 10 values decode to a hop
+    checksum        sha256 over the arrays (name, dtype, shape, bytes; names sorted)
+    meta            free-form: run, step, samples seen, validation loss, ...
+
+``read_weights`` refuses a file whose format, version or checksum does not match.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "dare_jax.weights"
+FORMAT_VERSION = 1
+MANIFEST_KEY = "__manifest__"
+
+
+class WeightsError(ValueError):
+    """An exported weight file that cannot be used (wrong format, version or checksum)."""
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def action_decoding(radius: int) -> dict:
+    d = 2 * radius + 1
+    return {"radius": radius, "values": 2 * d,
+            "rule": f"values[:{d}] one-hot of dx + {radius}, values[{d}:] of dy + {radius} (lattice steps), "
+                    f"each scaled to [-1, 1]; decode by argmax per half; neighbour k = (dy + {radius}) * {d} + "
+                    f"(dx + {radius}); hop (m) = node_resolution * (dx, dy)"}
+
+
+def write_weights(path, arrays: dict[str, np.ndarray], model: dict, graph: dict, schedule: dict,
+                  meta: dict | None = None) -> Path:
+    """Write arrays + manifest atomically (temp file, then rename)."""
+    path = Path(path)
+    arrays = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
+    if MANIFEST_KEY in arrays:
+        raise WeightsError(f"parameter name {MANIFEST_KEY!r} is reserved")
+    manifest = {"format": FORMAT, "version": FORMAT_VERSION, "model": model, "graph": graph,
+                "schedule": schedule, "actions": action_decoding(int(graph.get("neighbour_radius", 2))),
+                "checksum": checksum(arrays), "meta": meta or {}}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, **{MANIFEST_KEY: np.frombuffer(json.dumps(manifest).encode(), np.uint8)})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(buf.getvalue())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def read_weights(path) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, manifest) of an exported file, verified."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weights file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - any decoding failure means an unusable file
+        raise WeightsError(f"{path} is not a readable .npz weight file ({type(e).__name__}: {e})") from None
+    if MANIFEST_KEY not in data:
+        raise WeightsError(f"{path} has no {MANIFEST_KEY}: not a dare-jax weight file")
+    try:
+        manifest = json.loads(data.pop(MANIFEST_KEY).tobytes().decode())
+    except Exception as e:  # noqa: BLE001
+        raise WeightsError(f"{path}: the manifest is not valid JSON ({e})") from None
+    if manifest.get("format") != FORMAT:
+        raise WeightsError(f"{path}: format {manifest.get('format')!r}, expected {FORMAT!r}")
+    if manifest.get("version") != FORMAT_VERSION:
+        raise WeightsError(f"{path}: format version {manifest.get('version')}, this reader knows {FORMAT_VERSION}")
+    for key in ("model", "graph", "schedule", "checksum"):
+        if key not in manifest:
+            raise WeightsError(f"{path}: the manifest lacks {key!r}")
+    if checksum(data) != manifest["checksum"]:
+        raise WeightsError(f"{path}: checksum mismatch: the arrays are not the ones the manifest was written for")
+    return data, manifest
+
+
+def unflatten(arrays: dict[str, np.ndarray]) -> dict:
+    """{"a/b/c": x} -> {"a": {"b": {"c": x}}}."""
+    tree: dict = {}
+    for name, a in arrays.items():
+        node = tree
+        *parents, leaf = name.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = a
+    return tree
+
+
+def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in tree.items():
+        name = f"{prefix}/{k}" if prefix else str(k)
+        if isinstance(v, dict):
+            out.update(flatten(v, name))
+        else:
+            out[name] = np.asarray(v)
+    return out

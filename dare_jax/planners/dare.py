@@ -1,0 +1,134 @@
+"""DARE as a planner (SPEC "DARE policy", Execution): receding horizon, one hop per step.
+
+Each step: the robot belief feature of the new graph (the previous step's feature comes
+from the planner state; the first step repeats its own), ``pred_horizon`` hops sampled by
+DDIM (or DDPM) with noise keyed per episode, the first executed. When the decoded first
+hop is not an edge of the robot's node, the neighbour whose direction best matches the
+next 3 predicted hops (weighted mean absolute angle, weights 3, 2, 1; "stay" hops carry no
+direction and are left out) is taken instead. The whole predicted path (up to 8 hops,
+clipped to the lattice) is the drawn plan.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dare_jax.config import EnvConfig
+from dare_jax.graph import lattice
+from dare_jax.graph.observation import observe
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.diffusion import sample
+from dare_jax.model.graph_batch import lattice_graph
+from dare_jax.model.policy import DarePolicy
+from dare_jax.planners.base import PLAN_LEN, Planner
+
+
+@struct.dataclass
+class DareState:
+    prev: jax.Array  # float32[d] belief feature of the previous step
+    first: jax.Array  # bool no previous step yet
+    key: jax.Array
+    fallbacks: jax.Array  # int32 steps that needed the direction-matching fallback
+
+
+def decode_hops(x: jax.Array, r: int) -> jax.Array:
+    """[..., 2(2r+1)] -> neighbour index k (argmax per axis; k = (dy + r)(2r+1) + dx + r)."""
+    d = 2 * r + 1
+    return (x[..., d:].argmax(-1) * d + x[..., :d].argmax(-1)).astype(jnp.int32)
+
+
+def fallback_choice(hops: jax.Array, edges: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Neighbour index best matching the first 3 hops' directions among the robot's edges."""
+    off = jnp.asarray(lattice.neighbour_offsets(cfg), jnp.float32)  # [K, (dj, di)]
+    ang = jnp.arctan2(off[:, 1], off[:, 0])
+    moving = jnp.any(off != 0, -1)
+    h = hops[:3]
+    w = jnp.array([3.0, 2.0, 1.0]) * moving[h]
+    diff = jnp.abs((ang[:, None] - ang[h][None, :] + jnp.pi) % (2 * jnp.pi) - jnp.pi)  # [K, 3]
+    score = (diff * w).sum(-1) / jnp.maximum(w.sum(), 1e-9)
+    ok = edges & moving
+    k = jnp.argmin(jnp.where(ok, score, jnp.inf))
+    return jnp.where(ok.any(), k, lattice.self_slot(cfg)).astype(jnp.int32)
+
+
+def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int = PLAN_LEN) -> jax.Array:
+    """Lattice slots along the predicted hops (stopping at the lattice edge), -1 padded."""
+    off = jnp.asarray(lattice.neighbour_offsets(cfg))
+    i0, j0 = jnp.divmod(robot, cfg.lattice_w)
+    di = jnp.cumsum(off[hops, 1])
+    dj = jnp.cumsum(off[hops, 0])
+    i, j = i0 + di, j0 + dj
+    inside = jnp.cumprod((i >= 0) & (i < cfg.lattice_h) & (j >= 0) & (j < cfg.lattice_w)).astype(bool)
+    slots = jnp.where(inside, i * cfg.lattice_w + j, -1).astype(jnp.int32)
+    out = jnp.full(plan_len, -1, jnp.int32)
+    return out.at[: min(plan_len, slots.shape[0])].set(slots[:plan_len])
+
+
+@functools.lru_cache(maxsize=None)
+def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None) -> Planner:
+    """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
+    if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
+        from dare_jax.errors import DareError
+
+        raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
+    steps = mc.ddim_steps if steps is None else int(steps)
+    model = DarePolicy(mc)
+    r = cfg.neighbour_radius
+
+    def encode(params, state):
+        o = observe(state.graph, cfg)
+        g = lattice_graph(o.node_features, o.node_mask, o.edge_mask, o.robot, cfg)
+        return model.apply({"params": params}, g, method=DarePolicy.encode)[0], o
+
+    def init(key, state, params):
+        return DareState(prev=jnp.zeros(mc.d_model, jnp.float32), first=jnp.bool_(True), key=key,
+                         fallbacks=jnp.int32(0))
+
+    def act(ps: DareState, state, params):
+        feat, o = encode(params, state)
+        prev = jnp.where(ps.first, feat, ps.prev)
+        cond = jnp.stack([prev, feat])[None]  # [1, To=2, d]
+        key, k_s = jax.random.split(ps.key)
+
+        def eps_fn(x, t):
+            return model.apply({"params": params}, x, jnp.full((1,), t, jnp.int32), cond,
+                               method=DarePolicy.predict_noise)
+
+        x = sample(eps_fn, k_s, (1, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)[0]
+        hops = decode_hops(x, r)
+        ok = o.robot_edge[hops[0]]
+        k = jnp.where(ok, hops[0], fallback_choice(hops, o.robot_edge, cfg))
+        target = o.robot_nbr[k]
+        hops = hops.at[0].set(k)
+        plan = plan_slots(o.robot, hops, cfg)
+        return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
+                                 fallbacks=ps.fallbacks + (~ok).astype(jnp.int32)), plan
+
+    return Planner("dare", init, act, uses_params=True,
+                   description=f"DARE diffusion policy ({sampler}, {steps if sampler == 'ddim' else mc.diffusion_steps} steps)")
+
+
+def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None) -> Planner:
+    """A DARE planner with weights from an exported ``.npz`` or a training RUN folder."""
+    from dare_jax.model.export import load_weights
+
+    mc, params, _ = load_weights(weights, cfg)
+    return make_dare(mc, cfg, sampler, steps).with_params(params)
+
+
+from dare_jax.planners import register  # noqa: E402
+
+register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, **_: load_dare(weights, cfg, sampler, steps)
+                 if weights else _no_weights())
+
+
+def _no_weights():
+    from dare_jax.errors import DareError
+
+    raise DareError("planner 'dare' needs weights: pass --weights WEIGHTS.npz (or a RUN folder)")
+
+

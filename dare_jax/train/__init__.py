@@ -1,0 +1,1 @@
+"""Training: the jitted, data-parallel train step, the loop around it, checkpoints and sweeps."""

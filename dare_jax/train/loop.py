@@ -1,0 +1,340 @@
+"""``dare-jax train``: the training loop around the jitted step.
+
+RUN folder::
+
+    config.json        preset, model / train / env configs, data, seed, peak lr
+    metrics.jsonl      one JSON object per log, validation and closed-loop record
+    tb/                TensorBoard event files (the same scalars)
+    checkpoints/       orbax: latest + best k by validation loss (``checkpoints``)
+    loss.png           loss curves, written at the end
+
+Exactness: batch i, the step's noise and dropout are pure functions of (seed, i), and the
+state is saved whole, so a run stopped at step n and resumed reaches the same step-2n
+state as one that never stopped (tested).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from dare_jax.config import EnvConfig
+from dare_jax.data import corpus as C
+from dare_jax.errors import DareError
+from dare_jax.model.config import ModelConfig, TrainConfig, preset
+from dare_jax.model.graph_batch import FlatGraph
+from dare_jax.model.policy import count_params, init_params
+from dare_jax.train import checkpoints as ckpt
+from dare_jax.train.data import Prefetcher, fixed_batches, pack_batch
+from dare_jax.train.step import TrainState, init_state, make_eval_loss, make_train_step
+
+CONFIG_FILE = "config.json"
+
+
+# ---- configs and run folders ------------------------------------------------------------------
+
+def corpus_config(data: list[Path]) -> tuple[EnvConfig, list[dict]]:
+    manifests, cfg = C._load_many(C._as_paths(data), None)
+    return cfg, manifests
+
+
+def read_run_config(run: Path) -> tuple[ModelConfig, TrainConfig, EnvConfig, dict]:
+    f = Path(run) / CONFIG_FILE
+    if not f.is_file():
+        raise DareError(f"{run} is not a training run folder (no {CONFIG_FILE})")
+    try:
+        d = json.loads(f.read_text())
+        return (ModelConfig.from_dict(d["model"]), TrainConfig.from_dict(d["train"]), EnvConfig(**d["env"]), d)
+    except (KeyError, TypeError, ValueError) as e:
+        raise DareError(f"{f} is not a valid run config ({e})") from None
+
+
+def _sample_graph(mc: ModelConfig, cfg: EnvConfig, bucket: int) -> FlatGraph:
+    """A stand-in packed batch (one sample) with the shapes parameters need."""
+    n = cfg.n_nodes
+    mask = np.zeros((1, mc.obs_horizon, n), bool)
+    mask[..., 0] = True
+    edges = np.zeros((1, mc.obs_horizon, n, cfg.n_neighbours), bool)
+    feats = np.zeros((1, mc.obs_horizon, n, mc.node_dim), np.float32)
+    b = {"node_features": feats, "node_mask": mask, "edge_mask": edges, "robot": np.zeros((1, mc.obs_horizon), np.int32),
+         "actions": np.zeros((1, mc.pred_horizon, mc.action_dim), np.float32)}
+    packs, _ = pack_batch(b, cfg, 1, bucket)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), FlatGraph(**packs))
+
+
+def abstract_state_for(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig):
+    def make():
+        g = _sample_graph(mc, cfg, 8)
+        return init_state(init_params(mc, jax.random.key(0), g), tc, jax.random.key(0))
+
+    return jax.eval_shape(make)
+
+
+def new_states(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig, seeds: list[int], lrs: list[float]) -> TrainState:
+    """Fresh states for R runs, stacked on a leading run axis."""
+    g = _sample_graph(mc, cfg, 8)
+    states = []
+    for s, lr in zip(seeds, lrs):
+        k_init, k_run = jax.random.split(jax.random.key(s))
+        states.append(init_state(init_params(mc, k_init, g), tc, k_run, lr))
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+
+
+def run_index(states, r: int):
+    return jax.tree_util.tree_map(lambda x: x[r], states)
+
+
+def _check_config(run: Path, want: dict) -> None:
+    have = json.loads((run / CONFIG_FILE).read_text())
+    for key in ("model", "train", "env", "seed", "lr"):
+        if have.get(key) != want.get(key):
+            diff = ""
+            if isinstance(have.get(key), dict) and isinstance(want.get(key), dict):
+                diff = ", ".join(f"{k}: {have[key].get(k)} -> {want[key].get(k)}"
+                                 for k in sorted(set(have[key]) | set(want[key])) if have[key].get(k) != want[key].get(k))
+            raise DareError(f"{run} holds a run with another {key} ({diff or f'{have.get(key)} vs {want.get(key)}'}); "
+                            f"choose another RUN folder")
+
+
+# ---- logging -------------------------------------------------------------------------------
+
+class RunLog:
+    def __init__(self, run: Path):
+        self.run = run
+        self._f = open(run / "metrics.jsonl", "a")
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(run / "tb"))
+        except ImportError:  # pragma: no cover - tensorboardX is a declared dependency
+            self._tb = None
+
+    def write(self, kind: str, step: int, values: dict) -> None:
+        rec = {"kind": kind, "step": int(step), "time": round(time.time(), 3),
+               **{k: (float(v) if isinstance(v, (float, np.floating, np.ndarray, jax.Array, int)) else v)
+                  for k, v in values.items()}}
+        self._f.write(json.dumps(rec) + "\n")
+        self._f.flush()
+        if self._tb is not None:
+            for k, v in values.items():
+                if (isinstance(v, (int, float, np.floating)) or (hasattr(v, "shape") and np.ndim(v) == 0)) \
+                        and np.isfinite(float(v)):
+                    self._tb.add_scalar(f"{kind}/{k}", float(v), int(step))
+
+    def close(self) -> None:
+        self._f.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_losses(run: Path) -> Path | None:
+    f = run / "metrics.jsonl"
+    if not f.is_file():
+        return None
+    recs = [json.loads(line) for line in f.read_text().splitlines() if line.strip()]
+    tr = [(r["step"], r["loss"]) for r in recs if r["kind"] == "train"]
+    va = [(r["step"], r["val_loss"]) for r in recs if r["kind"] == "val"]
+    if not tr:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot(*zip(*tr), lw=0.8, label="train (batch)")
+    if va:
+        ax.plot(*zip(*va), "o-", ms=3, label="validation (EMA)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("noise MSE")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title(run.name)
+    fig.tight_layout()
+    out = run / "loss.png"
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+# ---- closed-loop check ------------------------------------------------------------------------
+
+def closed_loop(mc: ModelConfig, cfg: EnvConfig, params, maps: str, n: int, seed: int) -> dict:
+    """The policy drives ``n`` batched episodes on ``maps`` ("SPEC" or "SPEC@SKIP": leave the
+    first SKIP maps out); mean distance of the finished ones and the success rate."""
+    from dare_jax.env.rollout import rollout
+    from dare_jax.maps.sources import resolve_maps
+    from dare_jax.planners.dare import make_dare
+
+    maps, _, skip = maps.partition("@")
+    skip = int(skip or 0)
+    names, free, start = resolve_maps(maps, cfg, skip + n)
+    names, free, start = names[skip:], free[skip:], start[skip:]
+    keys = jax.random.split(jax.random.key(seed), len(names))
+    planner = make_dare(mc, cfg).with_params(params)
+    st, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), cfg, cfg.max_steps)
+    dist, done = np.asarray(st.distance), np.asarray(st.done)
+    return {"rollout_distance_m": float(dist[done].mean()) if done.any() else float("nan"),
+            "rollout_success": float(done.mean()), "rollout_episodes": len(names)}
+
+
+def default_rollout_maps(manifests: list[dict]) -> str | None:
+    meta = manifests[0].get("meta", {})
+    maps = meta.get("maps")
+    if not maps:
+        return None
+    if str(maps).startswith("generated:"):
+        return maps
+    return f"{maps}@{int(meta.get('skip_maps', 0))}"
+
+
+# ---- the loop ----------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class RunSpec:
+    out: Path
+    seed: int
+    lr: float
+
+
+def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None = None, resume: bool = False,
+          stop_at: int | None = None, overrides: dict | None = None, rollout_maps: str | None = None,
+          progress: bool = True) -> list[dict]:
+    """Train R runs that share shapes (one ``train`` is R = 1) on one corpus; returns summaries."""
+    mc, tc = preset(config)
+    if overrides:
+        mfields = {f.name for f in dataclasses.fields(ModelConfig)}
+        mc = dataclasses.replace(mc, **{k: v for k, v in overrides.items() if k in mfields})
+        tc = dataclasses.replace(tc, **{k: v for k, v in overrides.items() if k not in mfields})
+    if steps is not None:
+        tc = dataclasses.replace(tc, steps=int(steps))
+    data = [Path(p) for p in data]
+    cfg, manifests = corpus_config(data)
+    if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
+        raise DareError(f"corpus {data[0]}: neighbour_radius {cfg.neighbour_radius} needs action_dim "
+                        f"{2 * (2 * cfg.neighbour_radius + 1)}, the {config!r} model has {mc.action_dim}")
+    n_dev = jax.device_count()
+    if tc.batch_size % n_dev:
+        raise DareError(f"batch size {tc.batch_size} is not divisible by the {n_dev} devices")
+    train_r = C.CorpusReader(data, cfg, "train", tc.val_fraction, pad_end=True, cache_shards=64)
+    val_r = C.CorpusReader(data, cfg, "val", tc.val_fraction, pad_end=True, cache_shards=8) \
+        if any(C.is_val_episode([e["index"] for m in manifests for e in m["episodes"]], tc.val_fraction)) else None
+    train_r.verify()
+    if len(train_r) < tc.batch_size:
+        raise DareError(f"corpus {data[0]}: {len(train_r)} training samples, fewer than one batch of {tc.batch_size}")
+
+    # run folders
+    wants = []
+    for r in runs:
+        r.out.mkdir(parents=True, exist_ok=True)
+        want = {"preset": config, "model": mc.to_dict(), "train": tc.to_dict(), "env": cfg.to_dict(),
+                "data": [str(p) for p in data], "seed": r.seed, "lr": r.lr}
+        if (r.out / CONFIG_FILE).is_file():
+            _check_config(r.out, want)
+            if not resume:
+                raise DareError(f"{r.out} already holds this run; pass --resume to continue it")
+        elif resume and any(r.out.iterdir()):
+            raise DareError(f"{r.out} is not a training run folder (no {CONFIG_FILE}); cannot --resume")
+        else:
+            (r.out / CONFIG_FILE).write_text(json.dumps(want, indent=2))
+        wants.append(want)
+
+    mgrs = [ckpt.manager(r.out, tc.keep_best) for r in runs]
+    states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
+    start = 0
+    if resume:
+        latest = [m.latest_step() for m in mgrs]
+        if any(s is not None for s in latest):
+            if len(set(latest)) != 1:
+                raise DareError(f"runs of this group stopped at different steps {latest}; resume them one by one")
+            abstract = abstract_state_for(mc, tc, cfg)
+            restored = [ckpt.restore(m, abstract) for m in mgrs]
+            states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *restored)
+            start = int(latest[0])
+    end = tc.steps if stop_at is None else min(stop_at, tc.steps)
+    n_params = count_params(run_index(states, 0).params)
+
+    data_seed = runs[0].seed
+    val = fixed_batches(val_r, tc.batch_size, tc.val_batches, 0, n_dev, tc.node_bucket) if val_r else None
+    from dare_jax.runtime import batch_sharding
+
+    shard = batch_sharding()
+    put = (lambda x: jax.device_put(x, shard)) if shard is not None else jnp.asarray
+    step_fn = make_train_step(mc, tc)
+    eval_fn = make_eval_loss(mc)
+    logs = [RunLog(r.out) for r in runs]
+    roll_maps = rollout_maps if rollout_maps is not None else default_rollout_maps(manifests)
+    last_val = [math.nan] * len(runs)
+
+    def validate(step):
+        if val is None:
+            return None
+        tot = np.zeros(len(runs))
+        for packs, actions in val:
+            tot += np.asarray(eval_fn(states.ema, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions),
+                                      jax.random.key(1)))
+        v = tot / len(val)
+        for i, log in enumerate(logs):
+            log.write("val", step, {"val_loss": v[i]})
+        return v
+
+    def checkpoint(step):
+        v = validate(step)
+        for i, m in enumerate(mgrs):
+            last_val[i] = float(v[i]) if v is not None else math.nan
+            ckpt.save(m, run_index(states, i), {"val_loss": last_val[i] if v is not None else 0.0})
+
+    feed = Prefetcher(train_r, tc.batch_size, data_seed, start, n_dev, tc.node_bucket)
+    t0 = time.perf_counter()
+    bar = tqdm(total=end, initial=start, desc=f"train {runs[0].out.name}" + (f" (+{len(runs) - 1})" if len(runs) > 1 else ""),
+               unit="step", dynamic_ncols=True, disable=not progress)
+    acc = []
+    step = start
+    seen_t = time.perf_counter()
+    try:
+        for step in range(start, end):
+            packs, actions = next(feed)
+            states, metrics = step_fn(states, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions))
+            acc.append(metrics)
+            done = step + 1
+            if done % tc.log_every == 0 or done == end:
+                m = jax.tree_util.tree_map(lambda *x: np.mean(np.stack([np.asarray(v) for v in x]), 0), *acc)
+                if not np.all(np.isfinite(m["loss"])):
+                    raise DareError(f"training diverged at step {done}: loss {m['loss']}")
+                now = time.perf_counter()
+                sps = len(acc) * tc.batch_size / max(now - seen_t, 1e-9)
+                seen_t, acc = now, []
+                for i, log in enumerate(logs):
+                    log.write("train", done, {"loss": m["loss"][i], "grad_norm": m["grad_norm"][i], "lr": m["lr"][i],
+                                              "samples_per_s": sps, "samples_seen": done * tc.batch_size})
+                bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}", sps=f"{sps:.1f}")
+            if done % tc.ckpt_every == 0 and done != end:
+                checkpoint(done)
+            if roll_maps and tc.rollout_every and done % tc.rollout_every == 0:
+                for i, log in enumerate(logs):
+                    log.write("rollout", done, closed_loop(mc, cfg, run_index(states, i).ema, roll_maps,
+                                                           tc.rollout_episodes, runs[i].seed))
+            bar.update(1)
+        step = end
+        if end > start or not any(m.latest_step() == end for m in mgrs):
+            checkpoint(end)
+    finally:
+        feed.close()
+        bar.close()
+        for log in logs:
+            log.close()
+    wall = time.perf_counter() - t0
+    out = []
+    for i, r in enumerate(runs):
+        plot_losses(r.out)
+        out.append({"run": str(r.out), "step": step, "samples_seen": step * tc.batch_size, "params": n_params,
+                    "val_loss": last_val[i], "wall_s": round(wall, 1), "devices": n_dev, "seed": r.seed, "lr": r.lr})
+    return out

@@ -1,0 +1,118 @@
+"""The train state and the jitted train step (data-parallel over a ``jax.sharding`` mesh).
+
+A batch arrives as D packs (one per device, ``graph_batch.pack`` of its B/D samples' 2B/D
+graphs, equal capacity) stacked on a leading axis, which the mesh shards; parameters and
+optimiser state are replicated, so XLA all-reduces the gradients. Diffusion noise, diffusion
+step and dropout are drawn per sample from ``fold_in(step key, global sample index)``, so
+the step's result does not depend on how many devices share it (tested).
+
+Runs that share shapes (a sweep over learning rate and seed) train together: every leaf of
+the state carries a leading run axis R and the step is ``vmap``-ed over it, with one batch
+for all runs.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from dare_jax.model.config import ModelConfig, TrainConfig
+from dare_jax.model.graph_batch import FlatGraph
+from dare_jax.model.policy import DarePolicy
+from dare_jax.model.schedule import cosine_schedule
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 updates done
+    params: dict
+    ema: dict
+    opt_state: optax.OptState
+    key: jax.Array  # the run's base key (dropout / noise keys are folded from it per step)
+    lr: jax.Array  # float32 peak learning rate (a per-run hyper-parameter in sweeps)
+
+
+def lr_shape(tc: TrainConfig):
+    """Warm-up then cosine decay, peak 1 (the run's peak ``lr`` scales the updates)."""
+    return optax.warmup_cosine_decay_schedule(0.0, 1.0, max(tc.warmup_steps, 1), max(tc.steps, tc.warmup_steps + 1))
+
+
+def make_tx(tc: TrainConfig) -> optax.GradientTransformation:
+    """AdamW (SPEC: betas 0.9/0.95, weight decay 1e-3) on a unit-peak schedule; the peak
+    learning rate multiplies the resulting update (AdamW's decoupled decay scales with the
+    learning rate the same way), so it can differ per run inside one vmapped step."""
+    parts = [optax.clip_by_global_norm(tc.grad_clip)] if tc.grad_clip > 0 else []
+    parts.append(optax.adamw(lr_shape(tc), b1=tc.b1, b2=tc.b2, weight_decay=tc.weight_decay))
+    return optax.chain(*parts)
+
+
+def ema_decay(step, power: float, max_decay: float):
+    """diffusers' EMAModel: 1 - (1 + step) ** -power, clipped to [0, max] (0 at the first update)."""
+    s = jnp.maximum(step.astype(jnp.float32), 0.0)
+    return jnp.clip(1.0 - (1.0 + s) ** -power, 0.0, max_decay)
+
+
+def init_state(params, tc: TrainConfig, key: jax.Array, lr: float | None = None) -> TrainState:
+    return TrainState(step=jnp.int32(0), params=params, ema=jax.tree_util.tree_map(jnp.array, params),
+                      opt_state=make_tx(tc).init(params), key=key,
+                      lr=jnp.float32(tc.lr if lr is None else lr))
+
+
+def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_keys, train: bool):
+    """Loss of each sample of one pack: actions [b, Tp, A], sample_keys [b]."""
+    model = DarePolicy(mc)
+    ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
+    feats = model.apply({"params": params}, pack, method=DarePolicy.encode)
+    cond = feats.reshape(actions.shape[0], mc.obs_horizon, -1)
+
+    def one(a, c, key):
+        k_t, k_n, k_d = jax.random.split(key, 3)
+        k = jax.random.randint(k_t, (), 0, mc.diffusion_steps)
+        eps = jax.random.normal(k_n, a.shape, a.dtype)
+        x = jnp.sqrt(ac[k]) * a + jnp.sqrt(1 - ac[k]) * eps
+        pred = model.apply({"params": params}, x[None], k[None], c[None], train, rngs={"dropout": k_d},
+                           method=DarePolicy.predict_noise)[0]
+        return jnp.mean((pred - eps) ** 2)
+
+    return jax.vmap(one)(actions, cond, sample_keys)
+
+
+def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True):
+    """Mean loss over D packs [D, ...] with actions [D, b, Tp, A]."""
+    d, b = actions.shape[:2]
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(d * b)).reshape(d, b)
+    losses = jax.vmap(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train))(packs, actions, keys)
+    return losses.mean()
+
+
+def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs: FlatGraph, actions):
+    key = jax.random.fold_in(state.key, state.step)
+    loss, grads = jax.value_and_grad(lambda p: batch_loss(mc, p, packs, actions, key))(state.params)
+    updates, opt_state = make_tx(tc).update(grads, state.opt_state, state.params)
+    updates = jax.tree_util.tree_map(lambda u: u * state.lr, updates)
+    params = optax.apply_updates(state.params, updates)
+    decay = ema_decay(state.step, tc.ema_power, tc.ema_max)
+    ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, state.ema, params)
+    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads),
+               "lr": state.lr * lr_shape(tc)(state.step)}
+    return state.replace(step=state.step + 1, params=params, ema=ema, opt_state=opt_state), metrics
+
+
+@functools.lru_cache(maxsize=None)
+def make_train_step(mc: ModelConfig, tc: TrainConfig):
+    """jit(vmap over runs) of one update: (state[R], packs[D], actions[D, b]) -> (state, metrics[R])."""
+    fn = functools.partial(train_step_single, mc, tc)
+    return jax.jit(jax.vmap(fn, in_axes=(0, None, None)), donate_argnums=(0,))
+
+
+@functools.lru_cache(maxsize=None)
+def make_eval_loss(mc: ModelConfig):
+    """jit(vmap over runs) of the validation loss with given params (no dropout, fixed key)."""
+    def fn(params, packs, actions, key):
+        return batch_loss(mc, params, packs, actions, key, train=False)
+
+    return jax.jit(jax.vmap(fn, in_axes=(0, None, None, None)))
