@@ -14,10 +14,13 @@ from dare_jax.errors import DareError
 def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", out: Path = Path("outputs/eval"),
              limit: int | None = None, max_steps: int = 128, seed: int = 0, batch: int = 64,
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
-             max_frontiers: int | None = None, sensor_footprint: int = 3) -> None:
+             max_frontiers: int | None = None, sensor_footprint: int = 3, weights: str | None = None,
+             sampler: str = "ddim", ddim_steps: int | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
+    ``--weights`` (an exported .npz or a training RUN folder) is what planner ``dare`` runs,
+    with ``--sampler ddim|ddpm`` and ``--ddim-steps``.
     """
     from dare_jax.cli import _setup_jax
 
@@ -33,7 +36,9 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     cfg = EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint)
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
-    run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus)
+    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps}}
+    run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
+        planner_options=opts)
     print((out / "table.md").read_text())
     print(f"wrote {out}/results.json, table.md, distances.png" + (", gifs/" if gif else ""))
 
@@ -121,3 +126,84 @@ def bench_expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int =
 COMMANDS["demos"] = demos
 SUBCOMMANDS = {"demos": {"info": demos_info}}
 BENCH["expert"] = bench_expert
+
+
+# ---- training, export ----------------------------------------------------------------------------
+
+def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = None, seed: int = 0,
+          resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
+          rollout_maps: str | None = None, rollout_every: int | None = None) -> None:
+    """Train the DARE policy on a corpus (``--config paper|cpu|test``); resumable with ``--resume``.
+
+    Data-parallel over all devices (``DARE_JAX_CPU_DEVICES=N`` splits the CPU; on several
+    hosts launch one process per host with ``DARE_JAX_DISTRIBUTED=1`` and JAX's usual
+    coordinator variables). ``--stop-at N`` ends the session at step N of a ``--steps`` schedule.
+    """
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.runtime import maybe_initialize_distributed
+    from dare_jax.train.loop import RunSpec
+    from dare_jax.train.loop import train as run
+
+    maybe_initialize_distributed()
+    from dare_jax.model.config import preset
+
+    _, tc = preset(config)
+    overrides = {}
+    if batch is not None:
+        overrides["batch_size"] = batch
+    if rollout_every is not None:
+        overrides["rollout_every"] = rollout_every
+    res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
+              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps)
+    print(json.dumps(res[0]))
+
+
+def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
+           which: str = "best") -> None:
+    """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``)."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.model.export import export_params
+    from dare_jax.train.checkpoints import load_run_params
+    from dare_jax.train.loop import read_run_config
+
+    if which not in ("best", "latest"):
+        raise DareError(f"--which must be best or latest, got {which!r}")
+    mc, params, info = load_run_params(run, None, which=which, ema=ema)
+    _, tc, cfg, raw = read_run_config(run)
+    meta = {"run": str(run), "step": info["step"], "ema": ema, "which": which,
+            "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
+            "data": raw.get("data"), "metrics": info.get("metrics")}
+    path = export_params(params, mc, cfg, out, meta)
+    print(json.dumps({"out": str(path), "bytes": path.stat().st_size, **meta}))
+
+
+def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None, seed: int = 0,
+                json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Samples/s of the full train step (forward, backward, AdamW, EMA) on this machine."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.train.bench import bench_train as run
+
+    print(json.dumps(run(config, batch, steps, data, seed), indent=None if json_out else 2))
+
+
+def bench_infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_steps: int = 10, seed: int = 0,
+                json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """One planning call through jit (new-frame encoder + DDIM), batch 1 and 256."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.train.bench import bench_infer as run
+
+    print(json.dumps(run(config, batch, ddim_steps, seed=seed), indent=None if json_out else 2))
+
+
+COMMANDS["train"] = train
+COMMANDS["export"] = export
+BENCH["train"] = bench_train
+BENCH["infer"] = bench_infer

@@ -39,3 +39,15 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def maybe_initialize_distributed() -> bool:
+    """Multi-host training: with ``DARE_JAX_DISTRIBUTED=1`` call ``jax.distributed.initialize()``
+    (it reads the coordinator address, process count and id from JAX's environment
+    variables or the cluster, e.g. SLURM). Returns whether it did."""
+    if os.environ.get("DARE_JAX_DISTRIBUTED", "") not in ("1", "true", "yes"):
+        return False
+    import jax
+
+    jax.distributed.initialize()
+    return True

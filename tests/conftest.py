@@ -19,3 +19,16 @@ def dare_maps_dir() -> Path:
     if not DARE_MAPS.is_dir():
         pytest.skip(f"authors' DARE maps not found at {DARE_MAPS} (needs ../shared beside the repo)")
     return DARE_MAPS
+
+
+@pytest.fixture(scope="session")
+def tiny_corpus(tmp_path_factory) -> Path:
+    """A small corpus of synthetic episodes on the TINY world (24 episodes, 30 steps each)."""
+    from dare_jax.data.corpus import CorpusWriter, synthetic_episode
+    from tests.helpers import TINY
+
+    out = tmp_path_factory.mktemp("corpus") / "tiny"
+    with CorpusWriter(out, TINY, {"producer": "tests", "maps": "generated:4:0"}, 8) as w:
+        for i in range(24):
+            w.add(synthetic_episode(TINY, i, steps=30, seed=i))
+    return out

@@ -4,6 +4,8 @@ Both follow diffusers' schedulers with epsilon prediction and the predicted clea
 clipped to [-1, 1]: DDPM with the "fixed_small" variance, DDIM (eta = 0 by default) with
 "leading" timestep spacing and alpha_prod = 1 past the last step. Pure functions of
 ``(eps_fn, key, shape)``; ``eps_fn(x, k)`` predicts the noise for a batch at step ``k``.
+``x_init`` (optional, of ``shape``) replaces the initial noise draw (the rest of the key
+stream is unchanged), so another implementation can be fed identical noise.
 """
 
 from __future__ import annotations
@@ -16,16 +18,26 @@ import jax.numpy as jnp
 from dare_jax.model.schedule import cosine_schedule, ddim_timesteps
 
 
+def _start(k0, shape, x_init):
+    if x_init is None:
+        return jax.random.normal(k0, shape, jnp.float32)
+    x = jnp.asarray(x_init, jnp.float32)
+    if x.shape != tuple(shape):
+        raise ValueError(f"x_init has shape {x.shape}, expected {tuple(shape)}")
+    return x
+
+
 def _x0(x, eps, a_t, clip):
     x0 = (x - jnp.sqrt(1 - a_t) * eps) / jnp.sqrt(a_t)
     return jnp.clip(x0, -1.0, 1.0) if clip else x0
 
 
-def ddpm_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, clip: bool = True) -> jax.Array:
+def ddpm_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, clip: bool = True,
+                x_init: jax.Array | None = None) -> jax.Array:
     s = cosine_schedule(k_steps)
     ac = jnp.asarray(s["alphas_cumprod"])
     k0, key = jax.random.split(key)
-    x = jax.random.normal(k0, shape, jnp.float32)
+    x = _start(k0, shape, x_init)
     ts = jnp.arange(k_steps - 1, -1, -1, dtype=jnp.int32)
     keys = jax.random.split(key, k_steps)
 
@@ -47,13 +59,13 @@ def ddpm_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, clip: boo
 
 
 def ddim_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, steps: int, clip: bool = True,
-                eta: float = 0.0) -> jax.Array:
+                eta: float = 0.0, x_init: jax.Array | None = None) -> jax.Array:
     s = cosine_schedule(k_steps)
     ac = jnp.asarray(s["alphas_cumprod"])
     ts = ddim_timesteps(k_steps, steps)
     ratio = k_steps // steps
     k0, key = jax.random.split(key)
-    x = jax.random.normal(k0, shape, jnp.float32)
+    x = _start(k0, shape, x_init)
     keys = jax.random.split(key, steps)
 
     def body(x, inp):
@@ -75,9 +87,9 @@ def ddim_sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, steps: in
 
 
 def sample(eps_fn: Callable, key: jax.Array, shape, k_steps: int, method: str = "ddim", steps: int = 10,
-           clip: bool = True) -> jax.Array:
+           clip: bool = True, x_init: jax.Array | None = None) -> jax.Array:
     if method == "ddpm":
-        return ddpm_sample(eps_fn, key, shape, k_steps, clip)
+        return ddpm_sample(eps_fn, key, shape, k_steps, clip, x_init=x_init)
     if method == "ddim":
-        return ddim_sample(eps_fn, key, shape, k_steps, steps, clip)
+        return ddim_sample(eps_fn, key, shape, k_steps, steps, clip, x_init=x_init)
     raise ValueError(f"unknown sampler {method!r} (ddpm or ddim)")

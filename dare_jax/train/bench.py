@@ -46,9 +46,9 @@ def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: st
     cap = -(-cap // tc.node_bucket) * tc.node_bucket
     batches = [pack_batch(b, cfg, n_dev, tc.node_bucket, cap) for b in raw]
     from dare_jax.runtime import batch_sharding
+    from dare_jax.train.loop import device_putter
 
-    shard = batch_sharding()
-    put = (lambda x: jax.device_put(x, shard)) if shard is not None else jnp.asarray
+    put = device_putter(batch_sharding())
     states = new_states(mc, tc, cfg, [seed], [tc.lr])
     fn = make_train_step(mc, tc)
     dev = [(FlatGraph(**jax.tree_util.tree_map(put, p)), put(a)) for p, a in batches]

@@ -196,6 +196,22 @@ def default_rollout_maps(manifests: list[dict]) -> str | None:
     return f"{maps}@{int(meta.get('skip_maps', 0))}"
 
 
+def device_putter(shard):
+    """Host arrays [D, ...] -> device arrays sharded over the D axis (each process of a
+    multi-host run contributes the packs of its own devices)."""
+    if shard is None:
+        return jnp.asarray
+    if jax.process_count() == 1:
+        return lambda x: jax.device_put(x, shard)
+    n_local = jax.local_device_count()
+    lo = jax.process_index() * n_local
+
+    def put(x):
+        return jax.make_array_from_process_local_data(shard, np.asarray(x)[lo:lo + n_local], x.shape)
+
+    return put
+
+
 # ---- the loop ----------------------------------------------------------------------------------
 
 @dataclasses.dataclass
@@ -266,8 +282,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     val = fixed_batches(val_r, tc.batch_size, tc.val_batches, 0, n_dev, tc.node_bucket) if val_r else None
     from dare_jax.runtime import batch_sharding
 
-    shard = batch_sharding()
-    put = (lambda x: jax.device_put(x, shard)) if shard is not None else jnp.asarray
+    put = device_putter(batch_sharding())
     step_fn = make_train_step(mc, tc)
     eval_fn = make_eval_loss(mc)
     logs = [RunLog(r.out) for r in runs]

@@ -97,7 +97,7 @@ def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs
     params = optax.apply_updates(state.params, updates)
     decay = ema_decay(state.step, tc.ema_power, tc.ema_max)
     ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, state.ema, params)
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads),
+    metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
                "lr": state.lr * lr_shape(tc)(state.step)}
     return state.replace(step=state.step + 1, params=params, ema=ema, opt_state=opt_state), metrics
 

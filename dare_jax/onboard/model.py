@@ -1,0 +1,437 @@
+"""NumPy forward passes of the DARE policy (``dare_jax.model``), float32, no JAX.
+
+- ``Encoder``: the graph encoder over the valid nodes only (compacted rows): neighbour
+  attention scores as one dense ``Q K^T`` product read at the edges (padded per row),
+  softmax over each node's edges, then the robot cross-attention layer;
+- ``NoiseModel``: Chi et al.'s transformer. Condition token 0 (sinusoid of the step) goes
+  through the condition MLP once per timestep at load; cross-attention over the 3
+  condition tokens is folded into two small matrices per layer (``Wq K^T`` and ``V Wo``),
+  so a denoising step streams only the self-attention and FFN weights;
+- ``ddim_sample``: diffusers' DDIM (eta 0, x0 clipped to [-1, 1], "leading" spacing),
+  with an optional explicit initial noise.
+
+Parameters are the Flax tree (``read_weights`` + ``unflatten``): Dense kernels [in, out],
+LayerNorm ``scale``/``bias`` with epsilon 1e-6, exact (erf) GELU, Mish, ReLU. Each
+LayerNorm's scale and bias are folded into the Dense layer(s) that read it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.schedule import ddim_timesteps
+
+F32 = np.float32
+LN_EPS = 1e-6
+NEG = F32(-1e9)
+
+
+# ---- elementwise functions -------------------------------------------------------------------
+
+class _Interp:
+    """Piecewise-linear table of a smooth function on [lo, hi] (clamped outside), float64."""
+
+    def __init__(self, fn, lo: float, hi: float, per_unit: int):
+        n = int(round((hi - lo) * per_unit)) + 1
+        grid = lo + np.arange(n, dtype=np.float64) / per_unit
+        self.y = np.array([fn(g) for g in grid], np.float64)
+        self.d = np.append(np.diff(self.y), 0.0)
+        self.lo, self.per_unit, self.top = lo, float(per_unit), float(n - 1)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        t = np.multiply(x, self.per_unit, dtype=np.float64)
+        t -= self.lo * self.per_unit
+        np.clip(t, 0.0, self.top, out=t)
+        i = t.astype(np.intp)
+        t -= i
+        out = self.d[i]
+        out *= t
+        out += self.y[i]
+        return out
+
+
+# erf: linear interpolation every 1/2048 on [-6, 6] (error <= 0.97 h^2 / 8 = 3e-8; erf(6) = 1 in float64)
+_ERF = _Interp(math.erf, -6.0, 6.0, 2048)
+
+
+def erf(x) -> np.ndarray:
+    """Error function (float64 result, absolute error < 1e-7)."""
+    return _ERF(np.asarray(x))
+
+
+# standard normal CDF Phi on knots every 1/1024 in [-9, 9], float32: x * 1024 and its floor are
+# exact in float32, so the knot and the fraction are exact (Phi error < 1e-7)
+_PHI_UNIT, _PHI_LO = 1024, 9
+_phi = _Interp(lambda v: 0.5 * math.erfc(-v / math.sqrt(2.0)), -_PHI_LO, _PHI_LO, _PHI_UNIT)
+_PHI_Y, _PHI_D = _phi.y.astype(F32), _phi.d.astype(F32)
+del _phi
+
+
+def gelu(x: np.ndarray) -> np.ndarray:
+    """Exact GELU ``x * Phi(x)`` (as ``jax.nn.gelu(approximate=False)``), float32."""
+    u = np.multiply(x, F32(_PHI_UNIT), dtype=F32)
+    fl = np.floor(u)
+    u -= fl
+    i = fl.astype(np.intp)
+    i += _PHI_LO * _PHI_UNIT
+    out = np.take(_PHI_D, i, mode="clip")
+    out *= u
+    out += np.take(_PHI_Y, i, mode="clip")
+    out *= x
+    return out
+
+
+def mish(x: np.ndarray) -> np.ndarray:
+    return (x * np.tanh(np.logaddexp(F32(0), x))).astype(F32)
+
+
+def normalize(x: np.ndarray) -> np.ndarray:
+    """LayerNorm without its scale and bias (folded into the next Dense): float32."""
+    inv_d = F32(1.0 / x.shape[-1])
+    c = x - np.add.reduce(x, -1, keepdims=True) * inv_d
+    var = np.add.reduce(c * c, -1, keepdims=True)
+    var *= inv_d
+    var += F32(LN_EPS)
+    np.sqrt(var, out=var)
+    c /= var
+    return c
+
+
+def layer_norm(x: np.ndarray, p: dict) -> np.ndarray:
+    return normalize(x) * p["scale"] + p["bias"]
+
+
+def fold_norm(norm: dict, kernel: np.ndarray, bias: np.ndarray | None = None):
+    """``LN(x) @ W + b == normalize(x) @ W' + b'`` with W' = scale[:, None] W, b' = bias W + b."""
+    k = (norm["scale"].astype(np.float64)[:, None] * kernel).astype(F32)
+    b = norm["bias"].astype(np.float64) @ kernel
+    if bias is not None:
+        b = b + bias
+    return np.ascontiguousarray(k), b.astype(F32)
+
+
+def dense(x: np.ndarray, p: dict) -> np.ndarray:
+    y = x @ p["kernel"]
+    if "bias" in p:
+        y += p["bias"]
+    return y
+
+
+def sinusoidal(t, dim: int) -> np.ndarray:
+    """diffusion_policy's SinusoidalPosEmb (sin half, then cos half), float32."""
+    half = dim // 2
+    f = np.exp(np.arange(half, dtype=F32) * F32(-(math.log(10000.0) / (half - 1)))).astype(F32)
+    a = np.asarray(t, F32)[..., None] * f
+    return np.concatenate([np.sin(a), np.cos(a)], -1).astype(F32)
+
+
+def _softmax_rows(s: np.ndarray, axis: int = -1) -> np.ndarray:
+    s -= s.max(axis, keepdims=True)
+    np.exp(s, out=s)
+    s /= s.sum(axis, keepdims=True)
+    return s
+
+
+def as_float32_tree(tree):
+    if isinstance(tree, dict):
+        return {k: as_float32_tree(v) for k, v in tree.items()}
+    return np.ascontiguousarray(np.asarray(tree, F32))
+
+
+def _blocks(width: int, unit: int) -> int:
+    """How many equal column blocks of about ``unit`` to split ``width`` into."""
+    nb = max(1, width // max(unit, 1))
+    while width % nb:
+        nb -= 1
+    return nb
+
+
+# ---- encoder ---------------------------------------------------------------------------------
+
+class Encoder:
+    """The graph encoder on one compacted graph: ``feats [n, F]``, ``nbr [n, K]`` (row of
+    neighbour k, n = none), ``edge [n, K]`` bool, ``robot`` row -> belief feature ``[d]``."""
+
+    def __init__(self, params: dict, mc: ModelConfig):
+        p = as_float32_tree(params)
+        self.mc = mc
+        self.d, self.heads = mc.d_model, mc.enc_heads
+        self.embed = p["embed"]
+        self.layers = []
+        for i in range(mc.enc_layers):
+            lp = p[f"layer{i}"]
+            a = lp["attn"]
+            qkv, qkv_b = fold_norm(lp["norm1"], np.concatenate(
+                [a["query"]["kernel"], a["key"]["kernel"], a["value"]["kernel"]], 1))
+            fc1, fc1_b = fold_norm(lp["norm2"], lp["ffn"]["fc1"]["kernel"], lp["ffn"]["fc1"]["bias"])
+            self.layers.append({"qkv": qkv, "qkv_b": qkv_b, "out": a["out"]["kernel"],
+                                "fc1": fc1, "fc1_b": fc1_b, "fc2": lp["ffn"]["fc2"]})
+        ca = p["cross_attn"]
+        q, q_b = fold_norm(p["cross_norm1"], ca["query"]["kernel"])
+        kv, kv_b = fold_norm(p["cross_norm1"], np.concatenate([ca["key"]["kernel"], ca["value"]["kernel"]], 1))
+        fc1, fc1_b = fold_norm(p["cross_norm2"], p["cross_ffn"]["fc1"]["kernel"], p["cross_ffn"]["fc1"]["bias"])
+        self.cross = {"q": q, "q_b": q_b, "kv": kv, "kv_b": kv_b, "out": ca["out"]["kernel"],
+                      "fc1": fc1, "fc1_b": fc1_b, "fc2": p["cross_ffn"]["fc2"]}
+
+    def __call__(self, feats: np.ndarray, nbr: np.ndarray, edge: np.ndarray, robot: int) -> np.ndarray:
+        feats = np.asarray(feats, F32)
+        att = self.attention_layout(np.asarray(nbr), np.asarray(edge, bool), feats.shape[0])
+        h = dense(feats, self.embed)
+        for lp in self.layers:
+            h += self._neighbour_attention(normalize(h), lp, att)
+            f = normalize(h) @ lp["fc1"]
+            f += lp["fc1_b"]
+            np.maximum(f, 0, out=f)
+            h += dense(f, lp["fc2"])
+        return self._robot(h, int(robot))
+
+    @staticmethod
+    def attention_layout(nbr: np.ndarray, edge: np.ndarray, n: int) -> dict:
+        """Edges (row, col) as flat indices into the dense [n, n] score matrix, padded per row
+        to the largest degree D (padding points at the row's self entry and is masked)."""
+        rows, slots = np.nonzero(edge)  # row-major: grouped by row
+        cols = nbr[rows, slots]
+        keep = cols < n
+        rows, cols = rows[keep], cols[keep]
+        deg = np.bincount(rows, minlength=n)
+        if n == 0 or deg.min() == 0:
+            raise ValueError("encoder: every node needs at least its self edge")
+        pos = np.arange(rows.shape[0]) - np.repeat(np.cumsum(deg) - deg, deg)
+        dmax = int(deg.max())
+        pad = np.repeat((np.arange(n) * (n + 1))[:, None], dmax, 1)  # self entry r * n + r
+        pad[rows, pos] = rows * n + cols
+        bias = np.full((n, dmax), NEG, F32)
+        bias[rows, pos] = 0.0
+        return {"pad": pad, "bias": bias, "flat": rows * n + cols, "at": rows * dmax + pos}
+
+    def _neighbour_attention(self, x, lp, att):
+        n, d, nh = x.shape[0], self.d, self.heads
+        dh = d // nh
+        qkv = x @ lp["qkv"]
+        qkv += lp["qkv_b"]
+        q = qkv[:, :d].reshape(n, nh, dh).transpose(1, 0, 2)
+        kt = qkv[:, d:2 * d].reshape(n, nh, dh).transpose(1, 2, 0)
+        v = qkv[:, 2 * d:].reshape(n, nh, dh).transpose(1, 0, 2)
+        s = np.take((q @ kt).reshape(nh, n * n), att["pad"], axis=1)  # [H, n, D]
+        s *= F32(1.0 / math.sqrt(dh))
+        s += att["bias"]
+        p = _softmax_rows(s).reshape(nh, -1)
+        dense_p = np.zeros((nh, n * n), F32)
+        dense_p[:, att["flat"]] = np.take(p, att["at"], axis=1)
+        o = (dense_p.reshape(nh, n, n) @ v).transpose(1, 0, 2).reshape(n, d)
+        return o @ lp["out"]
+
+    def _robot(self, h, robot):
+        c = self.cross
+        d, nh = self.d, self.heads
+        dh = d // nh
+        n = h.shape[0]
+        x = normalize(h)
+        r = h[robot]
+        q = (x[robot] @ c["q"] + c["q_b"]).reshape(nh, dh)
+        kv = x @ c["kv"]
+        kv += c["kv_b"]
+        k = kv[:, :d].reshape(n, nh, dh)
+        v = kv[:, d:].reshape(n, nh, dh)
+        s = np.einsum("hd,nhd->nh", q, k) * F32(1.0 / math.sqrt(dh))
+        p = _softmax_rows(s, axis=0)
+        o = np.einsum("nh,nhd->hd", p, v).reshape(d)
+        r = r + o @ c["out"]
+        f = normalize(r) @ c["fc1"] + c["fc1_b"]
+        np.maximum(f, 0, out=f)
+        return (r + dense(f, c["fc2"])).astype(F32)
+
+
+# ---- noise model -----------------------------------------------------------------------------
+
+def masks(t_actions: int, t_obs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(causal mask [T, T], memory mask [T, 1 + To]); True = may attend (as ``model.noise``)."""
+    t = np.arange(t_actions)[:, None]
+    return np.arange(t_actions)[None, :] <= t, t >= (np.arange(1 + t_obs)[None, :] - 1)
+
+
+class NoiseModel:
+    """``eps(x [Tp, A], t, tables)`` for one sample; ``tables = prepare(cond [To, d], ts)``
+    once per planning call (it reuses buffers: one set of tables is live at a time)."""
+
+    def __init__(self, params: dict, mc: ModelConfig):
+        p = as_float32_tree(params)
+        self.mc = mc
+        self.d, self.heads = mc.noise_d, mc.noise_heads
+        self.p = p
+        causal, memory = masks(mc.pred_horizon, mc.obs_horizon)
+        self.self_bias = np.where(causal, F32(0), NEG).astype(F32)  # [T, T]
+        self.mem_bias = np.where(memory, F32(0), NEG).astype(F32)  # [T, S]
+        self.head, self.head_b = fold_norm(p["ln_f"], p["head"]["kernel"], p["head"]["bias"])
+        self.layers = []
+        d = self.d
+        for i in range(mc.noise_layers):
+            lp = p[f"layer{i}"]
+            sa, ca = lp["self_attn"], lp["cross_attn"]
+            # stacked [blocks, in, out] weights: several narrow products of the 8 action tokens
+            # stream the weights ~2x faster than one wide product (OpenBLAS, small M)
+            qkv, qkv_b = zip(*(fold_norm(lp["norm1"], sa[n]["kernel"], sa[n]["bias"])
+                               for n in ("query", "key", "value")))
+            cq, cq_b = fold_norm(lp["norm2"], ca["query"]["kernel"], ca["query"]["bias"])
+            nb = _blocks(mc.noise_ffn, d)
+            c = mc.noise_ffn // nb
+            fc1, fc1_b = fold_norm(lp["norm3"], lp["fc1"]["kernel"], lp["fc1"]["bias"])
+            self.layers.append({
+                "qkv": np.ascontiguousarray(np.stack(qkv)), "qkv_b": np.stack(qkv_b)[:, None, :],
+                "out": sa["out"], "cq": {"kernel": cq, "bias": cq_b}, "ck": ca["key"], "cv": ca["value"],
+                "co": ca["out"],
+                "fc1": np.ascontiguousarray(fc1.reshape(d, nb, c).transpose(1, 0, 2)),
+                "fc1_b": fc1_b.reshape(nb, 1, c),
+                "fc2": np.ascontiguousarray(lp["fc2"]["kernel"].reshape(nb, c, d)),
+                "fc2_b": lp["fc2"]["bias"]})
+        self._step_cache: dict[tuple, tuple] = {}
+
+    # memory tokens: mlp(token + cond_pos), token 0 = sinusoid(t), tokens 1.. = obs embeddings
+    def _memory(self, tokens: np.ndarray, slots: slice) -> np.ndarray:
+        p = self.p
+        ct = tokens + p["cond_pos_emb"][0, slots]
+        return dense(mish(dense(ct, p["cond_fc1"])), p["cond_fc2"])
+
+    def _fold(self, lp, mem: np.ndarray):
+        """Cross-attention of the action tokens over memory tokens ``mem [S, d]`` folded to
+        ``scores = normalize(h) @ a + c`` (a [d, H, S], c [H, S]) and ``out = p @ b`` (b [H, S, d])."""
+        d, nh = self.d, self.heads
+        dh = d // nh
+        s = mem.shape[0]
+        k = dense(mem, lp["ck"]).reshape(s, nh, dh)
+        v = dense(mem, lp["cv"]).reshape(s, nh, dh)
+        scale = F32(1.0 / math.sqrt(dh))
+        a = np.einsum("ihd,shd->ihs", lp["cq"]["kernel"].reshape(d, nh, dh), k) * scale
+        c = np.einsum("hd,shd->hs", lp["cq"]["bias"].reshape(nh, dh), k) * scale
+        b = np.einsum("shd,hde->hse", v, lp["co"]["kernel"].reshape(nh, dh, d))
+        return a, c, b
+
+    def step_tables(self, ts) -> tuple:
+        """Folded tables [nt, L, ...] with condition token 0 filled in for each timestep of
+        ``ts`` (cached; ``prepare`` fills in the observation tokens)."""
+        key = tuple(int(t) for t in ts)
+        if key not in self._step_cache:
+            d, nh, nl = self.d, self.heads, len(self.layers)
+            s = 1 + self.mc.obs_horizon
+            a = np.zeros((len(key), nl, d, nh, s), F32)
+            c = np.zeros((len(key), nl, nh, s), F32)
+            b = np.zeros((len(key), nl, nh, s, d), F32)
+            mem0 = self._memory(sinusoidal(np.array(key), d), slice(0, 1))  # [nt, d]
+            for li, lp in enumerate(self.layers):
+                for ti in range(len(key)):
+                    a0, c0, b0 = self._fold(lp, mem0[ti:ti + 1])
+                    a[ti, li, ..., :1], c[ti, li, :, :1], b[ti, li, :, :1] = a0, c0, b0
+            self._step_cache[key] = (key, a, c, b)
+        return self._step_cache[key]
+
+    def prepare(self, cond: np.ndarray, ts) -> dict:
+        """Tables for denoising at timesteps ``ts`` with condition ``cond`` float32[To, d_enc]:
+        ``{t: [(a [d, H*S], c [H, S], b [H*S, d]) per layer]}``."""
+        key, a, c, b = self.step_tables(ts)
+        to = cond.shape[0]
+        mem = self._memory(dense(np.asarray(cond, F32), self.p["cond_obs_emb"]), slice(1, 1 + to))
+        for li, lp in enumerate(self.layers):
+            a1, c1, b1 = self._fold(lp, mem)
+            a[:, li, ..., 1:], c[:, li, :, 1:], b[:, li, :, 1:] = a1, c1, b1
+        d, nl = self.d, len(self.layers)
+        hs = c.shape[-1] * c.shape[-2]
+        return {t: [(a[ti, li].reshape(d, hs), c[ti, li], b[ti, li].reshape(hs, d)) for li in range(nl)]
+                for ti, t in enumerate(key)}
+
+    def eps(self, x: np.ndarray, t: int, tables: dict) -> np.ndarray:
+        """Predicted noise float32[Tp, A] for noisy actions ``x [Tp, A]`` at step ``t``
+        (``tables`` from ``prepare`` with ``t`` among its timesteps)."""
+        p = self.p
+        d, nh = self.d, self.heads
+        dh = d // nh
+        tp = x.shape[0]
+        scale = F32(1.0 / math.sqrt(dh))
+        h = dense(np.asarray(x, F32), p["input_emb"]) + p["pos_emb"][0, :tp]
+        s_mem = 1 + self.mc.obs_horizon
+        sb, mb = self.self_bias[:tp, :tp], self.mem_bias[:tp, None, :]
+        for lp, (a, c, b) in zip(self.layers, tables[int(t)]):
+            # causal self-attention
+            qkv = normalize(h) @ lp["qkv"]  # [3, T, d]
+            qkv += lp["qkv_b"]
+            q = qkv[0].reshape(tp, nh, dh).transpose(1, 0, 2)
+            k = qkv[1].reshape(tp, nh, dh).transpose(1, 2, 0)
+            v = qkv[2].reshape(tp, nh, dh).transpose(1, 0, 2)
+            s = q @ k
+            s *= scale
+            s += sb
+            o = (_softmax_rows(s) @ v).transpose(1, 0, 2).reshape(tp, d)
+            h += dense(o, lp["out"])
+            # cross-attention over the condition tokens, folded
+            s = (normalize(h) @ a).reshape(tp, nh, s_mem)
+            s += c
+            s += mb
+            h += _softmax_rows(s).reshape(tp, nh * s_mem) @ b
+            h += lp["co"]["bias"]
+            # FFN
+            f = normalize(h) @ lp["fc1"]  # [blocks, T, c]
+            f += lp["fc1_b"]
+            h += (gelu(f) @ lp["fc2"]).sum(0)
+            h += lp["fc2_b"]
+        out = normalize(h) @ self.head
+        out += self.head_b
+        return out
+
+
+# ---- sampler ---------------------------------------------------------------------------------
+
+def ddim_sample(eps_fn, alphas_cumprod: np.ndarray, steps: int, shape=None, noise: np.ndarray | None = None,
+                rng: np.random.Generator | None = None, clip: bool = True) -> np.ndarray:
+    """DDIM, eta 0 (as ``dare_jax.model.diffusion.ddim_sample``); ``eps_fn(x, t)``.
+
+    The start is ``noise`` when given, else a standard normal draw of ``shape`` from ``rng``.
+    """
+    ac = np.asarray(alphas_cumprod, F32)
+    k = ac.shape[0]
+    ts = ddim_timesteps(k, steps)
+    ratio = k // steps
+    if noise is not None:
+        x = np.array(noise, F32)
+    else:
+        rng = rng if rng is not None else np.random.default_rng()
+        x = rng.standard_normal(shape, dtype=F32)
+    one = F32(1)
+    for t in ts.tolist():
+        e = eps_fn(x, t)
+        a_t = ac[t]
+        a_prev = ac[t - ratio] if t - ratio >= 0 else one
+        x0 = (x - np.sqrt(one - a_t) * e) / np.sqrt(a_t)
+        if clip:
+            np.clip(x0, -1.0, 1.0, out=x0)
+        x = (np.sqrt(a_prev) * x0 + np.sqrt(max(one - a_prev, F32(0))) * e).astype(F32)
+    return x
+
+
+class Policy:
+    """Encoder + noise model + DDIM from exported arrays (``unflatten``-ed) and the schedule."""
+
+    def __init__(self, params: dict, mc: ModelConfig, alphas_cumprod, ddim_steps: int | None = None):
+        self.mc = mc
+        self.encoder = Encoder(params["encoder"], mc)
+        self.noise = NoiseModel(params["noise"], mc)
+        self.alphas_cumprod = np.asarray(alphas_cumprod, F32)
+        self.ddim_steps = int(ddim_steps or mc.ddim_steps)
+        self.timesteps = ddim_timesteps(self.alphas_cumprod.shape[0], self.ddim_steps)
+        self.noise.step_tables(self.timesteps)
+
+    def sample(self, cond: np.ndarray, noise: np.ndarray | None = None,
+               rng: np.random.Generator | None = None) -> np.ndarray:
+        """Denoised actions float32[Tp, A] for ``cond [To, d]``."""
+        tables = self.noise.prepare(cond, self.timesteps)
+        if noise is not None:
+            noise = np.asarray(noise, F32).reshape(self.mc.pred_horizon, self.mc.action_dim)
+        return ddim_sample(lambda x, t: self.noise.eps(x, t, tables), self.alphas_cumprod, self.ddim_steps,
+                           (self.mc.pred_horizon, self.mc.action_dim), noise, rng)
+
+
+def decode_hops(x: np.ndarray, radius: int) -> np.ndarray:
+    """[..., 2(2r+1)] -> neighbour index k = (dy + r)(2r+1) + dx + r (argmax per axis)."""
+    d = 2 * radius + 1
+    return (np.argmax(x[..., d:], -1) * d + np.argmax(x[..., :d], -1)).astype(np.int64)

@@ -1,0 +1,157 @@
+"""Training: sharded step == single-device step, exact resume, checkpoints, export, errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dare_jax.errors import DareError
+from dare_jax.train.loop import RunSpec, train
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = {"val_every": 4, "ckpt_every": 4, "log_every": 2, "rollout_every": 0, "val_batches": 1, "batch_size": 4}
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
+    script = textwrap.dedent(f"""
+        import jax, numpy as np, jax.numpy as jnp
+        from dare_jax.runtime import enable_compilation_cache, batch_sharding
+        enable_compilation_cache({str(ROOT / ".jax_cache")!r})
+        from dare_jax.data.corpus import CorpusReader
+        from dare_jax.model.config import preset
+        from dare_jax.model.graph_batch import FlatGraph
+        from dare_jax.train.data import pack_batch
+        from dare_jax.train.loop import new_states, device_putter
+        from dare_jax.train.step import make_train_step
+        from tests.helpers import TINY
+        assert jax.device_count() == 4
+        mc, tc = preset("test")
+        r = CorpusReader({str(tiny_corpus)!r}, TINY, "all")
+        b = next(r.batches(8, seed=1))
+        fn = make_train_step(mc, tc)
+        out = []
+        for n_dev, put in ((1, jnp.asarray), (4, device_putter(batch_sharding()))):
+            packs, actions = pack_batch(b, TINY, n_dev, 64)
+            st = new_states(mc, tc, TINY, [0], [1e-3])
+            for _ in range(2):
+                st, m = fn(st, FlatGraph(**{{k: put(v) for k, v in packs.items()}}), put(actions))
+            out.append((float(m["loss"][0]), [np.asarray(x) for x in jax.tree_util.tree_leaves(st.params)]))
+        (l1, p1), (l4, p4) = out
+        assert abs(l1 - l4) < 1e-5, (l1, l4)
+        err = max(float(np.abs(a - c).max()) for a, c in zip(p1, p4))
+        assert err < 1e-5, err
+        print("OK", l1, l4, err)
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stdout + res.stderr
+
+
+def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
+    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=12, overrides=FAST,
+                 progress=False)
+    assert full[0]["step"] == 12
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=12, stop_at=8, overrides=FAST,
+          progress=False)
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=12, resume=True, overrides=FAST,
+          progress=False)
+    from dare_jax.train.checkpoints import load_run_params
+
+    _, a, ia = load_run_params(tmp_path / "full", which="latest", ema=False)
+    _, b, ib = load_run_params(tmp_path / "cut", which="latest", ema=False)
+    assert ia["step"] == ib["step"] == 12
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, atol=1e-6)
+    steps = sorted(int(p.name) for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit())
+    assert 12 in steps and len(steps) <= 1 + 2  # latest + best 2 (test preset keep_best = 2)
+    recs = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    assert {"train", "val"} <= {r["kind"] for r in recs}
+    assert (tmp_path / "full" / "loss.png").is_file() and any((tmp_path / "full" / "tb").iterdir())
+
+
+def test_bad_inputs_are_named(tiny_corpus, tmp_path):
+    run = tmp_path / "run"
+    train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False)
+    with pytest.raises(DareError, match="already holds this run"):
+        train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False)
+    with pytest.raises(DareError, match="another train"):
+        train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=3, overrides=FAST, progress=False, resume=True)
+    with pytest.raises(DareError, match="another seed"):
+        train("test", [tiny_corpus], [RunSpec(run, 1, 1e-3)], steps=2, overrides=FAST, progress=False, resume=True)
+    # a damaged checkpoint
+    ck = run / "checkpoints" / "2"
+    for f in ck.rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "metrics" not in f.parts:
+            f.write_bytes(b"garbage")
+    with pytest.raises(DareError, match="cannot be restored"):
+        train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False, resume=True)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DareError):
+        train("test", [empty], [RunSpec(tmp_path / "r2", 0, 1e-3)], steps=2, overrides=FAST, progress=False)
+
+
+def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
+    from dare_jax.model.export import export_params, load_weights
+    from dare_jax.model.config import preset
+    from dare_jax.onboard.weights import MANIFEST_KEY
+    from dare_jax.train.loop import new_states
+    from tests.helpers import TINY
+
+    mc, tc = preset("test")
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
+    f = export_params(params, mc, TINY, tmp_path / "w.npz", {"note": "test"})
+    mc2, p2, man = load_weights(f, TINY)
+    assert mc2 == mc and man["meta"]["note"] == "test"
+    for x, y in zip(_leaves(params), _leaves(p2)):
+        np.testing.assert_array_equal(x, y)
+    z = dict(np.load(f))
+    z["noise/head/bias"] = z["noise/head/bias"] + 1
+    np.savez(tmp_path / "tampered.npz", **z)
+    with pytest.raises(DareError, match="checksum"):
+        load_weights(tmp_path / "tampered.npz", TINY)
+    m = json.loads(bytes(z[MANIFEST_KEY]).decode())
+    m["version"] = 99
+    z[MANIFEST_KEY] = np.frombuffer(json.dumps(m).encode(), np.uint8)
+    np.savez(tmp_path / "v99.npz", **z)
+    with pytest.raises(DareError, match="version"):
+        load_weights(tmp_path / "v99.npz", TINY)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(DareError, match="not a readable"):
+        load_weights(tmp_path / "junk.npz", TINY)
+
+
+def test_dare_planner_explores_in_batched_rollouts():
+    import jax.numpy as jnp
+
+    from dare_jax.env.rollout import rollout
+    from dare_jax.model.config import preset
+    from dare_jax.planners.dare import make_dare
+    from dare_jax.train.loop import new_states
+    from tests.helpers import TINY, tiny_maps
+
+    mc, tc = preset("test")
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
+    free, start = tiny_maps(2)
+    pl = make_dare(mc, TINY).with_params(params)
+    keys = jax.random.split(jax.random.key(0), 2)
+    st, tr = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12, True)
+    assert np.asarray(tr.accepted).all()  # the fallback keeps every hop on an edge
+    assert int(np.asarray(st.refused).sum()) == 0
+    plan = np.asarray(tr.plan)
+    assert (plan[:, :, 0] >= 0).all() and (plan[:, :, 8:] == -1).all()
+    # same keys, same episode; other keys, another one
+    st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
+    np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
