@@ -203,7 +203,53 @@ def bench_infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_s
     print(json.dumps(run(config, batch, ddim_steps, seed=seed), indent=None if json_out else 2))
 
 
+def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
+    """Run a grid of training runs from a sweep file (runs sharing shapes train under one jit)."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.train.sweep import run_sweep
+
+    run_sweep(file, out)
+    target = out or None
+    from dare_jax.train.sweep import load_sweep
+
+    spec = load_sweep(file)
+    folder = Path(target or spec.get("out") or Path("runs/sweeps") / file.stem)
+    print((folder / "summary.md").read_text())
+
+
+def bench_onboard(weights: str | None = None, config: str = "paper", map_spec: Annotated[str | None, tyro.conf.arg(name="map")] = None,
+                  ddim_steps: int = 10, calls: int = 10, seed: int = 0,
+                  json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """The NumPy onboard planner: ms per plan() call (graph update, encoder, sampler), one thread.
+
+    Sets OMP/OpenBLAS/MKL threads to 1 before NumPy loads its BLAS (run it in a fresh process)."""
+    import os
+    import sys
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    if "numpy" in sys.modules:
+        try:
+            from threadpoolctl import threadpool_limits
+
+            threadpool_limits(1)
+        except ImportError:
+            pass
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.onboard.bench import bench_onboard as run
+
+    res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed)
+    res["threads"] = {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    print(json.dumps(res, indent=None if json_out else 2))
+
+
 COMMANDS["train"] = train
+BENCH["onboard"] = bench_onboard
+COMMANDS["sweep"] = sweep
 COMMANDS["export"] = export
 BENCH["train"] = bench_train
 BENCH["infer"] = bench_infer

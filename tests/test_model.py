@@ -78,13 +78,19 @@ def test_pack_is_symmetric_and_complete(batch):
         GB.pack(batch["node_features"], batch["node_mask"], batch["edge_mask"], batch["robot"], TINY, capacity=10)
 
 
-def test_gather_attention_equals_dense_masked_reference(batch):
+@pytest.mark.parametrize("attention", ["gather", "band"])
+def test_neighbour_attention_equals_dense_masked_reference(batch, attention):
     g = _pack(batch)
     params = init_params(MC, jax.random.key(0), g)
     enc = params["encoder"]
-    got = GraphEncoder(MC).apply({"params": enc}, g)
+    got = GraphEncoder(MC, attention).apply({"params": enc}, g)
     want = _dense_encoder(enc, g, MC)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5, rtol=1e-5)
+    # and the gradients of both forms agree (the gather's custom transpose, the band's blocks)
+    loss = lambda p, a: (GraphEncoder(MC, a).apply({"params": p}, g) ** 2).sum()  # noqa: E731
+    ga, gb = jax.grad(loss)(enc, attention), jax.grad(lambda p: (_dense_encoder(p, g, MC) ** 2).sum())(enc)
+    for x, y in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-4, rtol=1e-3)
 
 
 def test_padding_and_layout_invariance(batch):
@@ -92,7 +98,7 @@ def test_padding_and_layout_invariance(batch):
     params = init_params(MC, jax.random.key(1), g)["encoder"]
     enc = lambda gg: np.asarray(GraphEncoder(MC).apply({"params": params}, gg))  # noqa: E731
     base = enc(g)
-    np.testing.assert_allclose(enc(_pack(batch, capacity=g.feats.shape[0] + 200)), base, atol=1e-6)
+    np.testing.assert_allclose(enc(_pack(batch, capacity=g.feats.shape[0] + 256)), base, atol=1e-6)
     # one graph at a time in the lattice layout (the rollout's form), invalid slots included
     f, m, e, r = (batch[k].reshape((-1,) + batch[k].shape[2:]) for k in ("node_features", "node_mask", "edge_mask", "robot"))
     for i in range(0, len(r), 3):
@@ -113,7 +119,7 @@ def test_paper_config_size():
     mc, _ = preset("paper")
     g = GB.as_flat_graph(GB.pack(np.zeros((2, TINY.n_nodes, 5), np.float32),
                                  np.eye(1, TINY.n_nodes, dtype=bool).repeat(2, 0), np.zeros((2, TINY.n_nodes, 25), bool),
-                                 np.zeros(2, np.int32), TINY, bucket=8))
+                                 np.zeros(2, np.int32), TINY, bucket=32))
     shapes = jax.eval_shape(lambda: init_params(mc, jax.random.key(0), g))
     n = count_params(shapes)
     assert 12.5e6 < n < 13.1e6, n  # the paper's 12.8 M

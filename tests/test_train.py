@@ -155,3 +155,34 @@ def test_dare_planner_explores_in_batched_rollouts():
     # same keys, same episode; other keys, another one
     st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
     np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
+
+
+def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path):
+    from dare_jax.train.sweep import run_sweep
+
+    spec = {"config": "test", "data": [str(tiny_corpus)], "out": str(tmp_path / "sw"), "steps": 4,
+            "overrides": {**FAST, "batch_size": 4}, "grid": {"lr": [1e-3, 3e-3], "seed": [0, 1]}}
+    f = tmp_path / "sweep.json"
+    f.write_text(json.dumps(spec))
+    rows = run_sweep(f, progress=False)
+    assert len(rows) == 4 and len({r["group"] for r in rows}) == 1
+    assert (tmp_path / "sw" / "summary.md").is_file()
+    # a member of the vmapped group trains as the same run alone (data order follows the
+    # group's first seed, 0, so compare the seed-0 member); float differences of the
+    # batched reductions are amplified by Adam on near-zero gradients, hence the tolerance
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "alone0", 0, 3e-3)], steps=4,
+          overrides={**FAST, "batch_size": 4}, progress=False)
+    from dare_jax.train.checkpoints import load_run_params
+
+    w0 = [r for r in rows if r["lr"] == 3e-3 and r["seed"] == 0][0]
+    _, c, _ = load_run_params(Path(w0["run"]), which="latest", ema=False)
+    _, d, _ = load_run_params(tmp_path / "alone0", which="latest", ema=False)
+    err = max(float(np.abs(x - y).max()) for x, y in zip(_leaves(c), _leaves(d)))
+    assert err < 1e-4, err
+    loss = lambda run: [json.loads(x)["loss"] for x in (run / "metrics.jsonl").read_text().splitlines()  # noqa: E731
+                        if json.loads(x)["kind"] == "train"]
+    np.testing.assert_allclose(loss(Path(w0["run"])), loss(tmp_path / "alone0"), rtol=1e-4)
+    # runs with another lr really differ
+    w1 = [r for r in rows if r["lr"] == 1e-3 and r["seed"] == 0][0]
+    _, e, _ = load_run_params(Path(w1["run"]), which="latest", ema=False)
+    assert max(float(np.abs(x - y).max()) for x, y in zip(_leaves(c), _leaves(e))) > 1e-4

@@ -106,12 +106,14 @@ class TrainConfig:
 PRESETS: dict[str, tuple[ModelConfig, TrainConfig]] = {
     # the SPEC's sizes (~12.8 M parameters), the authors' optimiser settings
     "paper": (ModelConfig(), TrainConfig()),
-    # half the width, fewer layers: ~1/8 of the FLOPs per sample, so a few hours on 2 cores
-    # see ~10 epochs of a 4000-episode corpus (what it gives up: capacity, see README)
-    "cpu": (ModelConfig(d_model=128, enc_layers=4, enc_heads=4, enc_ffn=256, noise_d=128, noise_layers=4,
-                        noise_heads=4, noise_ffn=512, cond_hidden=512, dropout=0.1),
-            TrainConfig(batch_size=64, steps=60_000, lr=3e-4, warmup_steps=1000, grad_clip=1.0,
-                        val_every=1000, rollout_every=5000, ckpt_every=500, node_bucket=512)),
+    # a quarter of the encoder width, 4 + 4 layers: ~1/20 of the paper model's FLOPs per
+    # sample, so one 2-core machine sees a few epochs of a 1000-episode corpus in a few hours
+    # (what it gives up: capacity and the paper's 130 epochs; see README)
+    "cpu": (ModelConfig(d_model=64, enc_layers=4, enc_heads=4, enc_ffn=128, noise_d=128, noise_layers=4,
+                        noise_heads=4, noise_ffn=256, cond_hidden=256, dropout=0.1),
+            TrainConfig(batch_size=64, steps=8000, lr=5e-4, warmup_steps=300, grad_clip=1.0,
+                        val_every=250, val_batches=8, rollout_every=1000, rollout_episodes=8, ckpt_every=250,
+                        log_every=10, node_bucket=512)),
     # tiny, for the test suite
     "test": (ModelConfig(d_model=32, enc_layers=2, enc_heads=2, enc_ffn=64, noise_d=32, noise_layers=2,
                          noise_heads=2, noise_ffn=64, cond_hidden=64, dropout=0.1, diffusion_steps=20,

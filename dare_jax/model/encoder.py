@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from dare_jax.model.config import ModelConfig
 from dare_jax.model.graph_batch import FlatGraph
-from dare_jax.model.layers import NeighbourAttention, RobotAttention
+from dare_jax.model.layers import NeighbourAttention, RobotAttention, band_bias
 
 
 class FFN(nn.Module):
@@ -31,20 +31,24 @@ class EncoderLayer(nn.Module):
     ffn: int
 
     @nn.compact
-    def __call__(self, h, nbr, edge):
-        h = h + NeighbourAttention(self.d, self.heads, name="attn")(nn.LayerNorm(name="norm1")(h), nbr, edge)
+    def __call__(self, h, nbr, edge, band=None):
+        h = h + NeighbourAttention(self.d, self.heads, name="attn")(nn.LayerNorm(name="norm1")(h), nbr, edge, band)
         return h + FFN(self.d, self.ffn, name="ffn")(nn.LayerNorm(name="norm2")(h))
 
 
 class GraphEncoder(nn.Module):
+    """``attention="band"`` (default, fast) or ``"gather"``: the same function (tested)."""
+
     cfg: ModelConfig
+    attention: str = "band"
 
     @nn.compact
     def __call__(self, g: FlatGraph) -> jnp.ndarray:
         c = self.cfg
+        band = band_bias(g.band) if self.attention == "band" else None
         h = nn.Dense(c.d_model, name="embed")(g.feats)
         for i in range(c.enc_layers):
-            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, name=f"layer{i}")(h, g.nbr, g.edge)
+            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, name=f"layer{i}")(h, g.nbr, g.edge, band)
         norm = nn.LayerNorm(name="cross_norm1")
         r = h[g.robot]  # [G, d]
         r = r + RobotAttention(c.d_model, c.enc_heads, name="cross_attn")(norm(r), norm(h), g.graph, g.valid)

@@ -17,9 +17,17 @@ Two layouts produce it:
 Both keep the lattice's neighbour symmetry: ``nbr[nbr[m, j], K-1-j] == m`` whenever
 ``nbr[m, j] < C``, which lets the neighbour gather transpose itself as another gather
 (``layers.neighbour_gather``) instead of a scatter.
+
+Both also keep rows in lattice order within a graph, so a row's neighbours lie within
+``T`` rows of it (T = ``band_block(cfg)`` >= 2 * lattice_w + 2). ``band[c, j]`` says row
+c attends to row ``(c // T) * T - T + j`` (j < 3T): the encoder's attention runs as dense
+[T x 3T] blocks (matmuls), which XLA's CPU backend executes far faster than gathers.
+C is a multiple of T.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +47,7 @@ class FlatGraph:
     graph: jax.Array  # int32[C] graph of each row (0 on padding rows)
     valid: jax.Array  # bool[C]
     robot: jax.Array  # int32[G] row of each graph's robot node
+    band: jax.Array  # bool[C, 3T] attention mask in band form (see module doc)
 
     @property
     def n_graphs(self) -> int:
@@ -50,7 +59,31 @@ def _lattice_nbr(cfg: EnvConfig) -> np.ndarray:
     return np.where(inside, nbr, -1).astype(np.int64)
 
 
-def capacity_for(n_rows: int, bucket: int) -> int:
+def band_block(cfg: EnvConfig) -> int:
+    """Rows per attention block: a multiple of 32 covering the largest neighbour distance."""
+    reach = cfg.neighbour_radius * cfg.lattice_w + cfg.neighbour_radius
+    return 32 * -(-reach // 32)
+
+
+def band_mask(nbr: np.ndarray, edge: np.ndarray, block: int) -> np.ndarray:
+    """bool[C, 3T] from a neighbour table (NumPy); errors if a neighbour is out of reach."""
+    c, kk = nbr.shape
+    rows = np.arange(c)
+    pos = nbr - ((rows // block) * block - block)[:, None]
+    ok = edge & (nbr < c)
+    if ok.any() and (pos[ok].min() < 0 or pos[ok].max() >= 3 * block):
+        raise DareError(f"band_mask: a neighbour lies beyond the attention band of {block} rows")
+    out = np.zeros((c, 3 * block), bool)
+    r, k = np.nonzero(ok)
+    out[r, pos[r, k]] = True
+    return out
+
+
+def capacity_for(n_rows: int, bucket: int, cfg: EnvConfig | None = None) -> int:
+    """Rows for ``n_rows`` nodes: rounded up to ``bucket`` (made a multiple of the attention
+    block of ``cfg``)."""
+    if cfg is not None:
+        bucket = math.lcm(int(bucket), band_block(cfg))
     return max(bucket, -(-int(n_rows) // bucket) * bucket)
 
 
@@ -75,9 +108,13 @@ def pack(node_features: np.ndarray, node_mask: np.ndarray, edge_mask: np.ndarray
         bad = int(np.nonzero(~mask[np.arange(g), rob])[0][0])
         raise DareError(f"pack: graph {bad}: the robot's slot {rob[bad]} is not a valid node")
     total = int(mask.sum())
-    cap = capacity_for(total, bucket) if capacity is None else int(capacity)
+    cap = capacity_for(total, bucket, cfg) if capacity is None else int(capacity)
     if total > cap:
         raise DareError(f"pack: {total} nodes do not fit the capacity of {cap} rows")
+    block = band_block(cfg)
+    if cap % block:
+        raise DareError(f"pack: capacity {cap} is not a multiple of the attention block {block} "
+                        f"(choose a bucket that is)")
     row_of = np.full((g, n), cap, np.int64)
     gi, si = np.nonzero(mask)  # C order: graph by graph, slots ascending
     row_of[gi, si] = np.arange(total)
@@ -95,7 +132,7 @@ def pack(node_features: np.ndarray, node_mask: np.ndarray, edge_mask: np.ndarray
     valid = np.zeros(cap, bool)
     valid[:total] = True
     return {"feats": out_feats, "nbr": out_nbr, "edge": out_edge, "graph": graph, "valid": valid,
-            "robot": row_of[np.arange(g), rob].astype(np.int32)}
+            "robot": row_of[np.arange(g), rob].astype(np.int32), "band": band_mask(out_nbr, out_edge, block)}
 
 
 def stack_packs(packs: list[dict]) -> dict:
@@ -110,15 +147,36 @@ def as_flat_graph(d: dict) -> FlatGraph:
     return FlatGraph(**{k: jnp.asarray(v) for k, v in d.items()})
 
 
+def _lattice_band_tables(cfg: EnvConfig):
+    """Static tables of the lattice layout padded to C rows: nbr [C, K] and, for the band,
+    which neighbour slot k each band position holds (K = none)."""
+    n, kk = cfg.n_nodes, cfg.n_neighbours
+    block = band_block(cfg)
+    c = -(-n // block) * block
+    lat = _lattice_nbr(cfg)
+    nbr = np.full((c, kk), c, np.int64)
+    nbr[:n] = np.where(lat >= 0, lat, c)
+    rows = np.arange(c)
+    pos = nbr - ((rows // block) * block - block)[:, None]
+    which = np.full((c, 3 * block), kk, np.int32)
+    r, k = np.nonzero(nbr < c)
+    which[r, pos[r, k]] = k
+    return nbr.astype(np.int32), which, c
+
+
 def lattice_graph(node_features: jax.Array, node_mask: jax.Array, edge_mask: jax.Array, robot: jax.Array,
                   cfg: EnvConfig) -> FlatGraph:
-    """One graph in the lattice layout (JAX, traceable): rows are the N slots."""
+    """One graph in the lattice layout (JAX, traceable): rows are the N slots (padded to a
+    multiple of the attention block)."""
     n = cfg.n_nodes
-    lat = _lattice_nbr(cfg)
-    nbr = jnp.asarray(np.where(lat >= 0, lat, n).astype(np.int32))
-    return FlatGraph(feats=node_features.astype(jnp.float32), nbr=nbr, edge=edge_mask & node_mask[:, None],
-                     graph=jnp.zeros(n, jnp.int32), valid=node_mask,
-                     robot=jnp.reshape(robot, (1,)).astype(jnp.int32))
+    nbr, which, c = _lattice_band_tables(cfg)
+    pad = c - n
+    valid = jnp.pad(node_mask, (0, pad))
+    edge = jnp.pad(edge_mask & node_mask[:, None], ((0, pad), (0, 0)))
+    band = jnp.concatenate([edge, jnp.zeros((c, 1), bool)], 1)[jnp.arange(c)[:, None], jnp.asarray(which)]
+    return FlatGraph(feats=jnp.pad(node_features.astype(jnp.float32), ((0, pad), (0, 0))), nbr=jnp.asarray(nbr),
+                     edge=edge, graph=jnp.zeros(c, jnp.int32), valid=valid,
+                     robot=jnp.reshape(robot, (1,)).astype(jnp.int32), band=band)
 
 
 def check_symmetric(nbr: np.ndarray) -> bool:

@@ -43,24 +43,61 @@ def _ng_bwd(nbr, ct):
 neighbour_gather.defvjp(_ng_fwd, _ng_bwd)
 
 
+def gather_attention(q, k, v, nbr, edge):
+    """Row c attends over rows nbr[c, :] where edge (gathers). q, k, v [C, H, dh]."""
+    kn = neighbour_gather(k, nbr)  # [C, K, H, dh]
+    s = jnp.einsum("chd,ckhd->ckh", q, kn) / math.sqrt(q.shape[-1])
+    s = jnp.where(edge[:, :, None], s, NEG)
+    p = jax.nn.softmax(s, axis=1)
+    return jnp.einsum("ckh,ckhd->chd", p, neighbour_gather(v, nbr))
+
+
+def _windows(x, block: int):
+    """[C, ...] -> [C / T, 3T, ...]: block b sees rows bT - T .. bT + 2T - 1 (zeros outside)."""
+    c = x.shape[0]
+    nb = c // block
+    xp = jnp.pad(x, ((block, block),) + ((0, 0),) * (x.ndim - 1))
+    parts = [xp[i * block: i * block + c].reshape((nb, block) + x.shape[1:]) for i in range(3)]
+    return jnp.concatenate(parts, 1)
+
+
+def band_bias(band: jax.Array) -> jax.Array:
+    """Additive logits [C / T, 1, T, 3T] (0 = edge, NEG = none) of a band mask, computed once
+    per encoder call and shared by its layers."""
+    c, w = band.shape
+    block = w // 3
+    return jnp.where(band.reshape(c // block, 1, block, w), 0.0, NEG).astype(jnp.float32)
+
+
+def band_attention(q, k, v, bias):
+    """The same function as ``gather_attention`` as dense [T x 3T] blocks (see graph_batch);
+    ``bias`` from ``band_bias``. Heads-major layouts keep XLA's batched matmuls fast."""
+    c, h, dh = q.shape
+    nb, _, block, _ = bias.shape
+    qb = q.reshape(nb, block, h, dh).transpose(0, 2, 1, 3)
+    kw = _windows(k, block).transpose(0, 2, 3, 1)  # [nb, h, dh, 3T]
+    vw = _windows(v, block).transpose(0, 2, 1, 3)  # [nb, h, 3T, dh]
+    s = jnp.matmul(qb, kw) * (1.0 / math.sqrt(dh)) + bias
+    p = jax.nn.softmax(s, axis=-1)
+    return jnp.matmul(p, vw).transpose(0, 2, 1, 3).reshape(c, h, dh)
+
+
 class NeighbourAttention(nn.Module):
-    """Multi-head attention of each row over its graph neighbours (no biases, as ARiADNE's)."""
+    """Multi-head attention of each row over its graph neighbours (no biases, as ARiADNE's).
+
+    ``bias`` (``band_bias``) given: the blocked dense form (fast on CPU); else the gather form."""
 
     d: int
     heads: int
 
     @nn.compact
-    def __call__(self, x, nbr, edge):
+    def __call__(self, x, nbr, edge, bias=None):
         c = x.shape[0]
         dh = self.d // self.heads
         proj = lambda name: nn.Dense(self.d, use_bias=False, name=name)(x).reshape(c, self.heads, dh)  # noqa: E731
         q, k, v = proj("query"), proj("key"), proj("value")
-        kn = neighbour_gather(k, nbr)  # [C, K, H, dh]
-        s = jnp.einsum("chd,ckhd->ckh", q, kn) / math.sqrt(dh)
-        s = jnp.where(edge[:, :, None], s, NEG)
-        p = jax.nn.softmax(s, axis=1)
-        o = jnp.einsum("ckh,ckhd->chd", p, neighbour_gather(v, nbr)).reshape(c, self.d)
-        return nn.Dense(self.d, use_bias=False, name="out")(o)
+        o = band_attention(q, k, v, bias) if bias is not None else gather_attention(q, k, v, nbr, edge)
+        return nn.Dense(self.d, use_bias=False, name="out")(o.reshape(c, self.d))
 
 
 class RobotAttention(nn.Module):

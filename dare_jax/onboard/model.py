@@ -17,6 +17,7 @@ LayerNorm's scale and bias are folded into the Dense layer(s) that read it.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -77,6 +78,7 @@ def gelu(x: np.ndarray) -> np.ndarray:
     u -= fl
     i = fl.astype(np.intp)
     i += _PHI_LO * _PHI_UNIT
+    # beyond +-9 the index clips to the table's ends, where Phi is 0 / 1 and its step 0
     out = np.take(_PHI_D, i, mode="clip")
     out *= u
     out += np.take(_PHI_Y, i, mode="clip")
@@ -88,12 +90,17 @@ def mish(x: np.ndarray) -> np.ndarray:
     return (x * np.tanh(np.logaddexp(F32(0), x))).astype(F32)
 
 
+@functools.lru_cache(maxsize=8)
+def _mean_vector(d: int) -> np.ndarray:
+    return np.full((d, 1), 1.0 / d, F32)
+
+
 def normalize(x: np.ndarray) -> np.ndarray:
-    """LayerNorm without its scale and bias (folded into the next Dense): float32."""
-    inv_d = F32(1.0 / x.shape[-1])
-    c = x - np.add.reduce(x, -1, keepdims=True) * inv_d
-    var = np.add.reduce(c * c, -1, keepdims=True)
-    var *= inv_d
+    """LayerNorm without its scale and bias (folded into the next Dense): float32.
+    (Row means as products with a 1/d vector: fewer NumPy calls on small arrays.)"""
+    m = _mean_vector(x.shape[-1])
+    c = x - x @ m
+    var = np.square(c) @ m
     var += F32(LN_EPS)
     np.sqrt(var, out=var)
     c /= var
@@ -164,24 +171,42 @@ class Encoder:
         for i in range(mc.enc_layers):
             lp = p[f"layer{i}"]
             a = lp["attn"]
+            att_scale = 1.0 / math.sqrt(self.d // self.heads)  # folded into the queries
             qkv, qkv_b = fold_norm(lp["norm1"], np.concatenate(
-                [a["query"]["kernel"], a["key"]["kernel"], a["value"]["kernel"]], 1))
+                [a["query"]["kernel"] * att_scale, a["key"]["kernel"], a["value"]["kernel"]], 1))
             fc1, fc1_b = fold_norm(lp["norm2"], lp["ffn"]["fc1"]["kernel"], lp["ffn"]["fc1"]["bias"])
             self.layers.append({"qkv": qkv, "qkv_b": qkv_b, "out": a["out"]["kernel"],
                                 "fc1": fc1, "fc1_b": fc1_b, "fc2": lp["ffn"]["fc2"]})
+        # layer 0 reads normalize(embed(feats)): an affine map of the 5 features divided by the
+        # row's std, so its q/k/v projection is a [F, 3d] product of the features
+        we = self.embed["kernel"].astype(np.float64)
+        be = self.embed["bias"].astype(np.float64)
+        q0 = self.layers[0]["qkv"].astype(np.float64)
+        self.qkv0 = ((we - we.mean(1, keepdims=True)) @ q0).astype(F32)
+        self.qkv0_b = ((be - be.mean()) @ q0).astype(F32)
         ca = p["cross_attn"]
         q, q_b = fold_norm(p["cross_norm1"], ca["query"]["kernel"])
-        kv, kv_b = fold_norm(p["cross_norm1"], np.concatenate([ca["key"]["kernel"], ca["value"]["kernel"]], 1))
+        k, k_b = fold_norm(p["cross_norm1"], ca["key"]["kernel"])
+        v, v_b = fold_norm(p["cross_norm1"], ca["value"]["kernel"])
         fc1, fc1_b = fold_norm(p["cross_norm2"], p["cross_ffn"]["fc1"]["kernel"], p["cross_ffn"]["fc1"]["bias"])
-        self.cross = {"q": q, "q_b": q_b, "kv": kv, "kv_b": kv_b, "out": ca["out"]["kernel"],
+        self.cross = {"q": q, "q_b": q_b, "k": k, "k_b": k_b, "v": v, "v_b": v_b, "out": ca["out"]["kernel"],
                       "fc1": fc1, "fc1_b": fc1_b, "fc2": p["cross_ffn"]["fc2"]}
 
     def __call__(self, feats: np.ndarray, nbr: np.ndarray, edge: np.ndarray, robot: int) -> np.ndarray:
         feats = np.asarray(feats, F32)
         att = self.attention_layout(np.asarray(nbr), np.asarray(edge, bool), feats.shape[0])
         h = dense(feats, self.embed)
-        for lp in self.layers:
-            h += self._neighbour_attention(normalize(h), lp, att)
+        for i, lp in enumerate(self.layers):
+            if i == 0:
+                c = h - np.add.reduce(h, -1, keepdims=True) * F32(1.0 / self.d)
+                std = np.sqrt(np.add.reduce(c * c, -1, keepdims=True) * F32(1.0 / self.d) + F32(LN_EPS))
+                qkv = feats @ self.qkv0
+                qkv += self.qkv0_b
+                qkv /= std
+            else:
+                qkv = normalize(h) @ lp["qkv"]
+            qkv += lp["qkv_b"]
+            h += self._neighbour_attention(qkv, lp, att)
             f = normalize(h) @ lp["fc1"]
             f += lp["fc1_b"]
             np.maximum(f, 0, out=f)
@@ -207,16 +232,13 @@ class Encoder:
         bias[rows, pos] = 0.0
         return {"pad": pad, "bias": bias, "flat": rows * n + cols, "at": rows * dmax + pos}
 
-    def _neighbour_attention(self, x, lp, att):
-        n, d, nh = x.shape[0], self.d, self.heads
+    def _neighbour_attention(self, qkv, lp, att):
+        n, d, nh = qkv.shape[0], self.d, self.heads
         dh = d // nh
-        qkv = x @ lp["qkv"]
-        qkv += lp["qkv_b"]
         q = qkv[:, :d].reshape(n, nh, dh).transpose(1, 0, 2)
         kt = qkv[:, d:2 * d].reshape(n, nh, dh).transpose(1, 2, 0)
         v = qkv[:, 2 * d:].reshape(n, nh, dh).transpose(1, 0, 2)
         s = np.take((q @ kt).reshape(nh, n * n), att["pad"], axis=1)  # [H, n, D]
-        s *= F32(1.0 / math.sqrt(dh))
         s += att["bias"]
         p = _softmax_rows(s).reshape(nh, -1)
         dense_p = np.zeros((nh, n * n), F32)
@@ -225,21 +247,21 @@ class Encoder:
         return o @ lp["out"]
 
     def _robot(self, h, robot):
+        """Cross-attention of the robot's row over all rows, keys and values folded: scores
+        are ``x @ (Wk q)`` and the output projects the attention-weighted mean of ``x``."""
         c = self.cross
         d, nh = self.d, self.heads
         dh = d // nh
-        n = h.shape[0]
         x = normalize(h)
         r = h[robot]
-        q = (x[robot] @ c["q"] + c["q_b"]).reshape(nh, dh)
-        kv = x @ c["kv"]
-        kv += c["kv_b"]
-        k = kv[:, :d].reshape(n, nh, dh)
-        v = kv[:, d:].reshape(n, nh, dh)
-        s = np.einsum("hd,nhd->nh", q, k) * F32(1.0 / math.sqrt(dh))
-        p = _softmax_rows(s, axis=0)
-        o = np.einsum("nh,nhd->hd", p, v).reshape(d)
-        r = r + o @ c["out"]
+        q = (x[robot] @ c["q"] + c["q_b"]).reshape(nh, dh) * F32(1.0 / math.sqrt(dh))
+        u = np.einsum("ihd,hd->ih", c["k"].reshape(d, nh, dh), q)  # [d, H]
+        s = x @ u
+        s += np.einsum("hd,hd->h", c["k_b"].reshape(nh, dh), q)
+        p = _softmax_rows(s, axis=0)  # [n, H]
+        xbar = p.T @ x  # [H, d]
+        o = np.einsum("hi,ihd->hd", xbar, c["v"].reshape(d, nh, dh)) + c["v_b"].reshape(nh, dh)
+        r = r + o.reshape(d) @ c["out"]
         f = normalize(r) @ c["fc1"] + c["fc1_b"]
         np.maximum(f, 0, out=f)
         return (r + dense(f, c["fc2"])).astype(F32)
@@ -273,8 +295,10 @@ class NoiseModel:
             sa, ca = lp["self_attn"], lp["cross_attn"]
             # stacked [blocks, in, out] weights: several narrow products of the 8 action tokens
             # stream the weights ~2x faster than one wide product (OpenBLAS, small M)
-            qkv, qkv_b = zip(*(fold_norm(lp["norm1"], sa[n]["kernel"], sa[n]["bias"])
-                               for n in ("query", "key", "value")))
+            qkv, qkv_b = (list(a) for a in zip(*(fold_norm(lp["norm1"], sa[n]["kernel"], sa[n]["bias"])
+                                                 for n in ("query", "key", "value"))))
+            att_scale = F32(1.0 / math.sqrt(d // self.heads))  # folded into the queries
+            qkv[0], qkv_b[0] = qkv[0] * att_scale, qkv_b[0] * att_scale
             cq, cq_b = fold_norm(lp["norm2"], ca["query"]["kernel"], ca["query"]["bias"])
             nb = _blocks(mc.noise_ffn, d)
             c = mc.noise_ffn // nb
@@ -306,7 +330,8 @@ class NoiseModel:
         scale = F32(1.0 / math.sqrt(dh))
         a = np.einsum("ihd,shd->ihs", lp["cq"]["kernel"].reshape(d, nh, dh), k) * scale
         c = np.einsum("hd,shd->hs", lp["cq"]["bias"].reshape(nh, dh), k) * scale
-        b = np.einsum("shd,hde->hse", v, lp["co"]["kernel"].reshape(nh, dh, d))
+        # the output bias, split over the heads' softmax weights (each head's sum to 1)
+        b = np.einsum("shd,hde->hse", v, lp["co"]["kernel"].reshape(nh, dh, d)) + lp["co"]["bias"] / F32(nh)
         return a, c, b
 
     def step_tables(self, ts) -> tuple:
@@ -338,7 +363,8 @@ class NoiseModel:
             a[:, li, ..., 1:], c[:, li, :, 1:], b[:, li, :, 1:] = a1, c1, b1
         d, nl = self.d, len(self.layers)
         hs = c.shape[-1] * c.shape[-2]
-        return {t: [(a[ti, li].reshape(d, hs), c[ti, li], b[ti, li].reshape(hs, d)) for li in range(nl)]
+        cm = c[:, :, None] + self.mem_bias[None, None, :, None, :]  # [nt, L, T, H, S]: + memory mask
+        return {t: [(a[ti, li].reshape(d, hs), cm[ti, li], b[ti, li].reshape(hs, d)) for li in range(nl)]
                 for ti, t in enumerate(key)}
 
     def eps(self, x: np.ndarray, t: int, tables: dict) -> np.ndarray:
@@ -348,28 +374,24 @@ class NoiseModel:
         d, nh = self.d, self.heads
         dh = d // nh
         tp = x.shape[0]
-        scale = F32(1.0 / math.sqrt(dh))
         h = dense(np.asarray(x, F32), p["input_emb"]) + p["pos_emb"][0, :tp]
         s_mem = 1 + self.mc.obs_horizon
-        sb, mb = self.self_bias[:tp, :tp], self.mem_bias[:tp, None, :]
-        for lp, (a, c, b) in zip(self.layers, tables[int(t)]):
-            # causal self-attention
+        sb = self.self_bias[:tp, :tp]
+        for lp, (a, cm, b) in zip(self.layers, tables[int(t)]):
+            # causal self-attention (queries pre-scaled by 1 / sqrt(dh))
             qkv = normalize(h) @ lp["qkv"]  # [3, T, d]
             qkv += lp["qkv_b"]
             q = qkv[0].reshape(tp, nh, dh).transpose(1, 0, 2)
             k = qkv[1].reshape(tp, nh, dh).transpose(1, 2, 0)
             v = qkv[2].reshape(tp, nh, dh).transpose(1, 0, 2)
             s = q @ k
-            s *= scale
             s += sb
             o = (_softmax_rows(s) @ v).transpose(1, 0, 2).reshape(tp, d)
             h += dense(o, lp["out"])
-            # cross-attention over the condition tokens, folded
+            # cross-attention over the condition tokens, folded (bias and mask in cm, out bias in b)
             s = (normalize(h) @ a).reshape(tp, nh, s_mem)
-            s += c
-            s += mb
+            s += cm[:tp]
             h += _softmax_rows(s).reshape(tp, nh * s_mem) @ b
-            h += lp["co"]["bias"]
             # FFN
             f = normalize(h) @ lp["fc1"]  # [blocks, T, c]
             f += lp["fc1_b"]

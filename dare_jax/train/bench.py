@@ -42,8 +42,9 @@ def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: st
         n_dev = jax.device_count()
         it = reader.batch_ids(batch, epochs=None, seed=seed)
         raw = [reader.samples(next(it)) for _ in range(steps + 1)]
-    cap = max(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()) for b in raw)
-    cap = -(-cap // tc.node_bucket) * tc.node_bucket
+    from dare_jax.model.graph_batch import capacity_for
+
+    cap = capacity_for(max(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()) for b in raw), tc.node_bucket, cfg)
     batches = [pack_batch(b, cfg, n_dev, tc.node_bucket, cap) for b in raw]
     from dare_jax.runtime import batch_sharding
     from dare_jax.train.loop import device_putter

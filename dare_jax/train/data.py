@@ -28,7 +28,7 @@ def pack_batch(batch: dict, cfg: EnvConfig, n_dev: int, bucket: int, min_capacit
         raise DareError(f"batch size {b} is not divisible by the {n_dev} devices")
     per = b // n_dev
     counts = batch["node_mask"].reshape(n_dev, -1).sum(-1)
-    cap = max(capacity_for(int(counts.max()), bucket), int(min_capacity))
+    cap = max(capacity_for(int(counts.max()), bucket, cfg), int(min_capacity))
     packs = []
     for d in range(n_dev):
         sl = slice(d * per, (d + 1) * per)
@@ -66,7 +66,7 @@ class Prefetcher:
                 batch = self.reader.samples(ids)
                 need = int(batch["node_mask"].reshape(self.n_dev, -1).sum(-1).max())
                 if need > self.capacity:  # grow by >= 10% so that growth recompiles rarely
-                    self.capacity = capacity_for(max(need, int(self.capacity * 1.1)), self.bucket)
+                    self.capacity = capacity_for(max(need, int(self.capacity * 1.1)), self.bucket, self.reader.cfg)
                 item = pack_batch(batch, self.reader.cfg, self.n_dev, self.bucket, self.capacity)
                 while not self._stop.is_set():
                     try:
@@ -102,5 +102,5 @@ def fixed_batches(reader: CorpusReader, batch_size: int, n: int, seed: int, n_de
     if not batches:
         raise DareError(f"the validation split holds fewer than {n_dev} samples")
     # one capacity for all (one compiled shape)
-    cap = max(capacity_for(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()), bucket) for b in batches)
+    cap = max(capacity_for(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()), bucket, reader.cfg) for b in batches)
     return [pack_batch(b, reader.cfg, n_dev, bucket, cap) for b in batches]

@@ -72,7 +72,7 @@ def _sample_graph(mc: ModelConfig, cfg: EnvConfig, bucket: int) -> FlatGraph:
 
 def abstract_state_for(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig):
     def make():
-        g = _sample_graph(mc, cfg, 8)
+        g = _sample_graph(mc, cfg, 32)
         return init_state(init_params(mc, jax.random.key(0), g), tc, jax.random.key(0))
 
     return jax.eval_shape(make)
@@ -80,7 +80,7 @@ def abstract_state_for(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig):
 
 def new_states(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig, seeds: list[int], lrs: list[float]) -> TrainState:
     """Fresh states for R runs, stacked on a leading run axis."""
-    g = _sample_graph(mc, cfg, 8)
+    g = _sample_graph(mc, cfg, 32)
     states = []
     for s, lr in zip(seeds, lrs):
         k_init, k_run = jax.random.split(jax.random.key(s))

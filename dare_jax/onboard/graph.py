@@ -1,0 +1,382 @@
+"""The informative graph of an occupancy belief, vectorised NumPy (SPEC "Graph", "Frontiers
+and utility"; the same rules as ``dare_jax.graph``).
+
+- Nodes: lattice points every ``node_cells`` cells from an anchor cell (the first pose),
+  free in the belief and in the 8-connected free component of the robot's cell (found on
+  row runs of free cells with a hook-and-compress union-find);
+- edges: to the (2r+1)^2 lattice neighbours (self included) when the line is clear in
+  either direction (4-connected Bresenham, end cell not tested, free cells only);
+- frontiers: free cells with 2..7 unknown of their 8 neighbours, one per voxel of
+  ``voxel_cells`` aligned to the anchor (the cell nearest the voxel's lower corner);
+- utility: frontier points within ``utility_cells`` of a node with line of sight from the
+  node; counts <= ``min_utility`` and visited nodes become 0;
+- guidepost: the shortest path (Bellman-Ford over the edges, float32 as the JAX code)
+  from the robot's node to the nearest node with utility.
+
+Nodes are compacted: row c is the c-th valid lattice point in row-major order. Line-of-sight
+tests are gathers over precomputed segment tables (flat cell offsets per map width).
+Belief values: -1 unknown, 0 free, 1 occupied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import numpy as np
+
+UNKNOWN, FREE, OCCUPIED = -1, 0, 1
+POS_SCALE_M = 192.0
+UTILITY_SCALE = 39.0
+INF = np.float32(1e9)
+
+
+class OnboardError(ValueError):
+    """Input the onboard planner cannot use; the message names the input and the problem."""
+
+
+def line_cells(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:
+    """The authors' 4-connected Bresenham walk from (x0, y0) to (x1, y1), both included
+    (a copy of ``dare_jax.env.lines.line_cells``)."""
+    dx, dy = abs(x1 - x0), abs(y1 - y0)
+    x, y = x0, y0
+    error = dx - dy
+    x_inc = 1 if x1 > x0 else -1
+    y_inc = 1 if y1 > y0 else -1
+    dx *= 2
+    dy *= 2
+    cells = [(x, y)]
+    while not (x == x1 and y == y1):
+        if error > 0:
+            x += x_inc
+            error -= dy
+        else:
+            y += y_inc
+            error += dx
+        cells.append((x, y))
+    return cells
+
+
+# ---- static tables ---------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class GraphSettings:
+    node_cells: int  # lattice spacing in cells
+    cell_size: float  # metres per cell (node features are in metres)
+    utility_cells: float  # utility range in cells (a point counts when its distance is below)
+    voxel_cells: int  # frontier down-sampling voxel in cells
+    min_utility: int = 1
+    neighbour_radius: int = 2
+    max_frontiers: int | None = None  # keep at most this many points (voxel row-major), None: all
+
+    def __post_init__(self):
+        if self.node_cells < 1 or self.voxel_cells < 1 or self.utility_cells <= 0 or self.cell_size <= 0:
+            raise OnboardError(f"graph settings must be positive: {self}")
+
+    @property
+    def n_neighbours(self) -> int:
+        return (2 * self.neighbour_radius + 1) ** 2
+
+    @property
+    def self_slot(self) -> int:
+        return self.n_neighbours // 2
+
+
+class _Segments:
+    """Cell offsets of many segments in one array (CSR): segment s is ``dx/dy[start[s]:start[s] + length[s]]``."""
+
+    def __init__(self, segs: list[list[tuple[int, int]]]):
+        self.length = np.array([len(s) for s in segs], np.int64)
+        self.start = np.concatenate([[0], np.cumsum(self.length)[:-1]]).astype(np.int64)
+        cells = np.array([c for s in segs for c in s], np.int64).reshape(-1, 2)
+        self.dx, self.dy = cells[:, 0], cells[:, 1]
+        self._flat: dict[int, np.ndarray] = {}
+
+    def flat(self, w: int) -> np.ndarray:
+        if w not in self._flat:
+            self._flat = {w: self.dy * w + self.dx}
+        return self._flat[w]
+
+
+@functools.lru_cache(maxsize=8)
+def static_tables(s: GraphSettings):
+    """Neighbour offsets, edge segments, edge lengths (m), the utility stencil and the voxel rank
+    for ``s`` (cached)."""
+    r, k = s.neighbour_radius, s.node_cells
+    off = np.array([(dj, di) for di in range(-r, r + 1) for dj in range(-r, r + 1)], np.int64)  # (dj, di)
+    edge_segs = _Segments([line_cells(0, 0, int(dj) * k, int(di) * k)[:-1] for dj, di in off])
+    length_m = (np.sqrt((off.astype(np.float64) ** 2).sum(-1)) * k * s.cell_size).astype(np.float32)
+    # utility stencil per sub-position (rx, ry) of a point inside its lattice cell: the in-range
+    # nodes (dj, di) from the point's lattice cell, and the tested cells relative to the point
+    rng2 = float(s.utility_cells) ** 2
+    reach = int(math.ceil(s.utility_cells / k)) + 1
+    pair_dj, pair_di, segs, first, count = [], [], [], [], []
+    for ry in range(k):
+        for rx in range(k):
+            first.append(len(pair_dj))
+            for di in range(-reach, reach + 1):
+                for dj in range(-reach, reach + 1):
+                    dx, dy = rx - dj * k, ry - di * k  # point - node, cells
+                    if dx * dx + dy * dy < rng2:
+                        pair_dj.append(dj)
+                        pair_di.append(di)
+                        segs.append([(cx - dx, cy - dy) for cx, cy in line_cells(0, 0, dx, dy)[:-1]])
+            count.append(len(pair_dj) - first[-1])
+    util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs),
+            "first": np.array(first, np.int64), "count": np.array(count, np.int64)}
+    rank = _inner_rank(s.voxel_cells)
+    return off, edge_segs, length_m, util, rank
+
+
+def _inner_rank(v: int) -> np.ndarray:
+    """Rank of each in-voxel offset (iy * v + ix) by distance to the lower corner, then row-major."""
+    iy, ix = np.divmod(np.arange(v * v), v)
+    order = np.lexsort((np.arange(v * v), ix ** 2 + iy ** 2))
+    rank = np.empty(v * v, np.int64)
+    rank[order] = np.arange(v * v)
+    return rank
+
+
+def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For groups of ``counts`` items: (group of each item, index of the item inside its group)."""
+    total = int(counts.sum())
+    group = np.repeat(np.arange(counts.shape[0]), counts)
+    within = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    return group, within
+
+
+def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Segments, w: int) -> np.ndarray:
+    """bool[m]: every cell of segment ``seg[i]`` (offsets from flat cell ``base[i]``) is free."""
+    lengths = table.length[seg]
+    item, within = _expand(lengths)
+    cells = base[item] + table.flat(w)[table.start[seg][item] + within]
+    blocked = np.concatenate([[0], np.cumsum(~np.take(free_flat, cells, mode="clip"), dtype=np.int64)])
+    ends = np.cumsum(lengths)
+    return blocked[ends] == blocked[ends - lengths]
+
+
+# ---- connectivity ----------------------------------------------------------------------------
+
+def free_runs(free: np.ndarray):
+    """Maximal horizontal runs of free cells: (row, first col, last col), row-major."""
+    h, w = free.shape
+    pad = np.zeros((h, w + 2), np.int8)
+    pad[:, 1:-1] = free
+    d = np.diff(pad, axis=1)
+    rows, c0 = np.nonzero(d == 1)
+    _, c1 = np.nonzero(d == -1)
+    return rows, c0, c1 - 1
+
+
+def run_labels(rows: np.ndarray, c0: np.ndarray, c1: np.ndarray, w: int) -> np.ndarray:
+    """Component label (smallest run index) of every run, 8-connectivity."""
+    n = rows.shape[0]
+    lab = np.arange(n)
+    if n == 0:
+        return lab
+    b = w + 2
+    start_key = rows * b + c0
+    end_key = rows * b + c1
+    lo = np.searchsorted(end_key, (rows + 1) * b + c0 - 1, "left")
+    hi = np.searchsorted(start_key, (rows + 1) * b + c1 + 1, "right")
+    cnt = np.maximum(hi - lo, 0)
+    ea, within = _expand(cnt)
+    eb = lo[ea] + within
+    while ea.shape[0]:
+        la, lb = lab[ea], lab[eb]
+        diff = la != lb
+        if not diff.any():
+            break
+        ea, eb, la, lb = ea[diff], eb[diff], la[diff], lb[diff]
+        np.minimum.at(lab, np.maximum(la, lb), np.minimum(la, lb))
+        while True:
+            nxt = lab[lab]
+            if np.array_equal(nxt, lab):
+                break
+            lab = nxt
+    return lab
+
+
+# ---- the graph -------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Graph:
+    """One frame's graph, nodes compacted in row-major lattice order."""
+
+    ij: np.ndarray  # int64[n, 2] lattice (i, j) relative to the anchor (row, column), may be < 0
+    cells: np.ndarray  # int64[n, 2] grid cell (x, y)
+    nbr: np.ndarray  # int64[n, K] row of lattice neighbour k, n where it is not a node
+    edge: np.ndarray  # bool[n, K]
+    counts: np.ndarray  # int64[n] frontier points observed
+    utility: np.ndarray  # int64[n]
+    dist: np.ndarray  # float32[n] graph distance (m) from the robot's node, INF when unreachable
+    pred: np.ndarray  # int64[n] predecessor on a shortest path, -1 at the robot / none
+    guidepost: np.ndarray  # bool[n]
+    robot: int  # row of the robot's node
+    target: int  # row of the nearest node with utility, -1 when none
+    frontiers: np.ndarray  # int64[F, 2] down-sampled frontier points (x, y)
+    n_frontiers: int  # before truncation to max_frontiers
+    features: np.ndarray  # float32[n, 5] DARE node features
+    offsets: np.ndarray  # int64[K, 2] lattice offsets (dj, di) of the neighbour slots
+
+    @property
+    def n(self) -> int:
+        return self.ij.shape[0]
+
+    @property
+    def done(self) -> bool:
+        """Exploration complete: no node has utility."""
+        return int(self.utility.sum()) == 0
+
+
+def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSettings,
+                visit_robot: bool = True) -> Graph:
+    """The graph of ``belief`` int8[H, W] (-1/0/1, [y, x]) on the lattice through
+    ``anchor_cell`` (x, y; may lie outside the grid) with the robot at the free cell
+    ``robot_cell``; its node is the node nearest that cell. ``visited``: lattice (i, j)
+    the robot has been at (``visit_robot``: its current node counts as visited)."""
+    h, w = belief.shape
+    k = s.node_cells
+    off, edge_segs, length_m, util_t, rank = static_tables(s)
+    kk = off.shape[0]
+    ax, ay = int(anchor_cell[0]), int(anchor_cell[1])
+    rx, ry = int(robot_cell[0]), int(robot_cell[1])
+    free = belief == FREE
+    if not free[ry, rx]:
+        raise OnboardError(f"the robot's cell ({rx}, {ry}) is not free")
+    free_flat = free.reshape(-1)
+
+    # lattice points inside the grid: x = ox + k * jl, y = oy + k * il
+    ox, oy = ax % k, ay % k
+    j0, i0 = (ox - ax) // k, (oy - ay) // k  # lattice (j, i) of local (0, 0)
+    lw, lh = (w - 1 - ox) // k + 1, (h - 1 - oy) // k + 1
+    if lw <= 0 or lh <= 0:
+        raise OnboardError("no lattice point lies inside the grid")
+    lat_free = free[oy::k, ox::k][:lh, :lw]
+
+    # the robot's 8-connected free component, tested at the lattice points
+    rows, c0, c1 = free_runs(free)
+    lab = run_labels(rows, c0, c1, w)
+    b = w + 2
+    start_key = rows * b + c0
+    il_f, jl_f = np.nonzero(lat_free)
+    cx, cy = ox + k * jl_f, oy + k * il_f
+    run = np.searchsorted(start_key, cy * b + cx, "right") - 1
+    robot_run = np.searchsorted(start_key, ry * b + rx, "right") - 1
+    conn = lab[run] == lab[robot_run]
+    il, jl = il_f[conn], jl_f[conn]
+    cells = np.stack([ox + k * jl, oy + k * il], -1)
+    n = il.shape[0]
+    if n == 0:
+        raise OnboardError(f"no lattice node lies in the free space connected to the robot's cell ({rx}, {ry}) "
+                           f"(node spacing {k} cells)")
+    row_of = np.full((lh, lw), -1, np.int64)
+    row_of[il, jl] = np.arange(n)
+
+    # neighbour table (compact rows) and line-of-sight edges
+    r = s.neighbour_radius
+    padded = np.full((lh + 2 * r, lw + 2 * r), -1, np.int64)
+    padded[r:r + lh, r:r + lw] = row_of
+    nbr = padded[il[:, None] + r + off[None, :, 1], jl[:, None] + r + off[None, :, 0]]
+    has = nbr >= 0
+    nbr = np.where(has, nbr, n)
+    node_flat = cells[:, 1] * w + cells[:, 0]
+    pa, pk = np.nonzero(has)
+    los = np.zeros((n + 1, kk), bool)
+    los[pa, pk] = _clear(free_flat, node_flat[pa], pk, edge_segs, w)
+    edge = has & (los[:n] | los[nbr, (kk - 1) - np.arange(kk)[None, :]])
+
+    # frontiers, down-sampled per voxel aligned to the anchor
+    unknown = np.zeros((h + 2, w + 2), np.int8)
+    unknown[1:-1, 1:-1] = belief == UNKNOWN
+    cnt = np.zeros((h, w), np.int8)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dx != 1 or dy != 1:
+                cnt += unknown[dy:dy + h, dx:dx + w]
+    fy, fx = np.nonzero(free & (cnt >= 2) & (cnt <= 7))
+    v = s.voxel_cells
+    vx, ix = np.divmod(fx - ax, v)
+    vy, iy = np.divmod(fy - ay, v)
+    if fx.shape[0]:
+        vkey = (vy - vy.min()) * (vx.max() - vx.min() + 1) + (vx - vx.min())
+        order = np.lexsort((rank[iy * v + ix], vkey))
+        firsts = order[np.r_[True, vkey[order][1:] != vkey[order][:-1]]]
+    else:
+        firsts = np.zeros(0, np.int64)
+    n_frontiers = firsts.shape[0]
+    if s.max_frontiers is not None:
+        firsts = firsts[: s.max_frontiers]
+    px, py = fx[firsts], fy[firsts]
+
+    # utility: frontier points each node sees
+    counts = np.zeros(n, np.int64)
+    if px.shape[0]:
+        cj, rxp = np.divmod(px - ox, k)
+        ci, ryp = np.divmod(py - oy, k)
+        sub = ryp * k + rxp
+        pt, within = _expand(util_t["count"][sub])
+        pair = util_t["first"][sub][pt] + within
+        nj = cj[pt] + util_t["dj"][pair]
+        ni = ci[pt] + util_t["di"][pair]
+        on = (nj >= 0) & (nj < lw) & (ni >= 0) & (ni < lh)
+        node = np.where(on, row_of[np.clip(ni, 0, lh - 1), np.clip(nj, 0, lw - 1)], -1)
+        ok = node >= 0
+        pt, pair, node = pt[ok], pair[ok], node[ok]
+        seen = _clear(free_flat, (py * w + px)[pt], pair, util_t["segs"], w)
+        counts = np.bincount(node[seen], minlength=n).astype(np.int64)
+    ij = np.stack([il + i0, jl + j0], -1)
+    robot = int(np.argmin((cells[:, 0] - rx) ** 2 + (cells[:, 1] - ry) ** 2))
+    vis = np.zeros(n, bool)
+    vis[robot] = visit_robot
+    if visited:
+        vis_ij = np.array(sorted(visited), np.int64).reshape(-1, 2) - [i0, j0]
+        inside = (vis_ij[:, 0] >= 0) & (vis_ij[:, 0] < lh) & (vis_ij[:, 1] >= 0) & (vis_ij[:, 1] < lw)
+        vrow = row_of[vis_ij[inside, 0], vis_ij[inside, 1]]
+        vis[vrow[vrow >= 0]] = True
+    utility = np.where((counts <= s.min_utility) | vis, 0, counts)
+
+    dist, pred = shortest_paths(edge, nbr, length_m, robot, s.self_slot)
+    d = np.where((utility > 0) & (dist < INF), dist, INF)
+    target = int(np.argmin(d))
+    target = target if d[target] < INF else -1
+    guide = np.zeros(n, bool)
+    node_i = target
+    while node_i >= 0 and not guide[node_i]:
+        guide[node_i] = True
+        node_i = int(pred[node_i])
+
+    feats = np.zeros((n, 5), np.float32)
+    scale = np.float32(s.cell_size) / np.float32(POS_SCALE_M)
+    feats[:, :2] = (cells - cells[robot]).astype(np.float32) * scale
+    feats[:, 2] = utility.astype(np.float32) / np.float32(UTILITY_SCALE)
+    feats[:, 3] = guide
+    feats[robot, 4] = -1.0
+    return Graph(ij=ij, cells=cells, nbr=nbr, edge=edge, counts=counts, utility=utility, dist=dist, pred=pred,
+                 guidepost=guide, robot=robot, target=target, frontiers=np.stack([px, py], -1),
+                 n_frontiers=n_frontiers, features=feats, offsets=off)
+
+
+def shortest_paths(edge: np.ndarray, nbr: np.ndarray, length_m: np.ndarray, source: int, self_slot: int):
+    """Bellman-Ford in float32 (as ``dare_jax.graph.graph.shortest_paths``): (dist, pred)."""
+    n = edge.shape[0]
+    dist = np.full(n + 1, INF, np.float32)
+    dist[source] = 0.0
+    step = np.where(edge, length_m[None, :], INF).astype(np.float32)
+    while True:
+        cand = np.min(dist[nbr] + step, axis=1)
+        new = np.minimum(dist[:n], cand)
+        improved = (new < dist[:n] - np.float32(1e-4)).any()
+        dist[:n] = new
+        if not improved:
+            break
+    dist = dist[:n].copy()
+    d_all = np.append(dist, INF)
+    cand = np.where(edge, d_all[nbr] + length_m[None, :], INF)
+    cand[:, self_slot] = INF
+    kbest = np.argmin(cand, axis=1)
+    best = cand[np.arange(n), kbest]
+    has = (best <= dist + np.float32(1e-4)) & (dist < INF) & (np.arange(n) != source)
+    pred = np.where(has, nbr[np.arange(n), kbest], -1)
+    return dist, pred
