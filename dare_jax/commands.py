@@ -43,15 +43,25 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     print(f"wrote {out}/results.json, table.md, distances.png" + (", gifs/" if gif else ""))
 
 
-def demo(out: Path = Path("outputs/demo"), n_maps: int = 8, seed: int = 0,
-         planners: str = "nearest,utility,optimal") -> None:
-    """The main job on an embedded default: generated maps, batched exploration, table, PNG, GIF."""
+def demo(out: Path = Path("outputs/demo"), n_maps: int = 8, seed: int = 0, planners: str | None = None,
+         weights: str | None = None) -> None:
+    """The main job on an embedded default: generated maps, batched exploration, table, PNG, GIF.
+
+    Runs the shipped DARE weights (``data/dare_cpu.npz``, or ``--weights``) beside Nearest
+    and the ground-truth planner; without weights, Nearest, Utility and the ground truth.
+    """
     from dare_jax.cli import _setup_jax
 
     _setup_jax()
-    from dare_jax.demo import run_demo
+    from dare_jax.demo import SHIPPED_WEIGHTS, run_demo
 
-    run_demo(out, n_maps=n_maps, seed=seed, planners=[p for p in planners.split(",") if p])
+    if weights is None and SHIPPED_WEIGHTS.is_file():
+        weights = str(SHIPPED_WEIGHTS)
+    if planners is None:
+        planners = "dare,nearest,optimal" if weights else "nearest,utility,optimal"
+        if not weights:
+            print(f"(no DARE weights at {SHIPPED_WEIGHTS}: running the classical planners only)")
+    run_demo(out, n_maps=n_maps, seed=seed, planners=[p for p in planners.split(",") if p], weights=weights)
 
 
 COMMANDS = {"evaluate": evaluate, "demo": demo}

@@ -18,8 +18,11 @@ from dare_jax.planners import get_planner
 from dare_jax.viz import grid, render_belief, write_png
 
 
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "data" / "dare_cpu.npz"
+
+
 def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "utility"),
-             max_steps: int = 256) -> dict:
+             max_steps: int = 256, weights: str | Path | None = None) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = EnvConfig(max_steps=max_steps)
@@ -45,11 +48,12 @@ def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "ut
     print()
 
     # 2. batched exploration with each planner
-    results = evaluate(list(planners), spec, out, cfg, seed=seed, gif=True, gif_limit=1)
+    opts = {"dare": {"weights": str(weights)}} if weights else {}
+    results = evaluate(list(planners), spec, out, cfg, seed=seed, gif=True, gif_limit=1, planner_options=opts)
     print((out / "table.md").read_text())
 
     # 3. ground truth vs belief, at the start and at the end (first planner)
-    final, _ = rollout(get_planner(planners[0], cfg), episode_keys(seed, n_maps), jnp.asarray(free),
+    final, _ = rollout(get_planner(planners[0], cfg, **opts.get(planners[0], {})), episode_keys(seed, n_maps), jnp.asarray(free),
                        jnp.asarray(start), cfg, cfg.max_steps)
     k = min(4, n_maps)
     rows = [[render_belief(np.where(free[i], 0, 1).astype(np.int8), scale=1) for i in range(k)],

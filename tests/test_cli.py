@@ -99,3 +99,21 @@ def test_render_image_refuses_unencodable_start():
     free = np.ones((250, 250), bool)
     with pytest.raises(MapError):
         render_image(free, np.array([3, 100]))
+
+
+def test_train_export_cli(capsys, tiny_corpus, tmp_path):
+    run_dir = tmp_path / "run"
+    args = ["train", "--data", str(tiny_corpus), "--out", str(run_dir), "--config", "test", "--steps", "2",
+            "--batch", "4", "--rollout-every", "0"]
+    rc, out, err = run(capsys, *args)
+    assert rc == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["step"] == 2
+    rc, out, err = run(capsys, *args)  # the same RUN again without --resume
+    assert rc == 1 and "already holds this run" in err and len(err.strip().splitlines()) == 1
+    rc, out, err = run(capsys, "export", str(run_dir), "--out", str(tmp_path / "w.npz"))
+    assert rc == 0, err
+    assert json.loads(out)["step"] == 2 and (tmp_path / "w.npz").is_file()
+    rc, _, err = run(capsys, "export", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.npz"))
+    assert rc == 1 and "not a training run folder" in err
+    rc, _, err = run(capsys, "evaluate", "--planners", "dare", "--maps", "generated:1:0")
+    assert rc == 1 and "needs weights" in err

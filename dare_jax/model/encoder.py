@@ -8,6 +8,8 @@ layer does), then its FFN: the robot belief feature, one d-vector per graph.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax.numpy as jnp
 
@@ -19,21 +21,25 @@ from dare_jax.model.layers import NeighbourAttention, RobotAttention, band_bias
 class FFN(nn.Module):
     d: int
     hidden: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        return nn.Dense(self.d, name="fc2")(nn.relu(nn.Dense(self.hidden, name="fc1")(x)))
+        h = nn.relu(nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(x))
+        return nn.Dense(self.d, dtype=self.dtype, name="fc2")(h)
 
 
 class EncoderLayer(nn.Module):
     d: int
     heads: int
     ffn: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, h, nbr, edge, band=None):
-        h = h + NeighbourAttention(self.d, self.heads, name="attn")(nn.LayerNorm(name="norm1")(h), nbr, edge, band)
-        return h + FFN(self.d, self.ffn, name="ffn")(nn.LayerNorm(name="norm2")(h))
+        a = NeighbourAttention(self.d, self.heads, self.dtype, name="attn")(nn.LayerNorm(name="norm1")(h), nbr, edge, band)
+        h = h + a.astype(h.dtype)
+        return h + FFN(self.d, self.ffn, self.dtype, name="ffn")(nn.LayerNorm(name="norm2")(h)).astype(h.dtype)
 
 
 class GraphEncoder(nn.Module):
@@ -41,6 +47,7 @@ class GraphEncoder(nn.Module):
 
     cfg: ModelConfig
     attention: str = "band"
+    dtype: Any = jnp.float32  # compute type of the layers' matmuls (bfloat16: mixed precision)
 
     @nn.compact
     def __call__(self, g: FlatGraph) -> jnp.ndarray:
@@ -48,7 +55,7 @@ class GraphEncoder(nn.Module):
         band = band_bias(g.band) if self.attention == "band" else None
         h = nn.Dense(c.d_model, name="embed")(g.feats)
         for i in range(c.enc_layers):
-            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, name=f"layer{i}")(h, g.nbr, g.edge, band)
+            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, self.dtype, name=f"layer{i}")(h, g.nbr, g.edge, band)
         norm = nn.LayerNorm(name="cross_norm1")
         r = h[g.robot]  # [G, d]
         r = r + RobotAttention(c.d_model, c.enc_heads, name="cross_attn")(norm(r), norm(h), g.graph, g.valid)

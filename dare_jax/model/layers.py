@@ -9,6 +9,7 @@ reversed neighbour slots, so forward and backward both stream through memory.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -77,27 +78,30 @@ def band_attention(q, k, v, bias):
     qb = q.reshape(nb, block, h, dh).transpose(0, 2, 1, 3)
     kw = _windows(k, block).transpose(0, 2, 3, 1)  # [nb, h, dh, 3T]
     vw = _windows(v, block).transpose(0, 2, 1, 3)  # [nb, h, 3T, dh]
-    s = jnp.matmul(qb, kw) * (1.0 / math.sqrt(dh)) + bias
-    p = jax.nn.softmax(s, axis=-1)
+    s = jnp.matmul(qb, kw).astype(jnp.float32) * (1.0 / math.sqrt(dh)) + bias
+    p = jax.nn.softmax(s, axis=-1).astype(q.dtype)
     return jnp.matmul(p, vw).transpose(0, 2, 1, 3).reshape(c, h, dh)
 
 
 class NeighbourAttention(nn.Module):
     """Multi-head attention of each row over its graph neighbours (no biases, as ARiADNE's).
 
-    ``bias`` (``band_bias``) given: the blocked dense form (fast on CPU); else the gather form."""
+    ``bias`` (``band_bias``) given: the blocked dense form (fast on CPU); else the gather form.
+    ``dtype``: the matmuls' compute type (bfloat16 for mixed-precision training); the
+    softmax stays float32, parameters float32."""
 
     d: int
     heads: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x, nbr, edge, bias=None):
         c = x.shape[0]
         dh = self.d // self.heads
-        proj = lambda name: nn.Dense(self.d, use_bias=False, name=name)(x).reshape(c, self.heads, dh)  # noqa: E731
+        proj = lambda name: nn.Dense(self.d, use_bias=False, dtype=self.dtype, name=name)(x).reshape(c, self.heads, dh)  # noqa: E731
         q, k, v = proj("query"), proj("key"), proj("value")
         o = band_attention(q, k, v, bias) if bias is not None else gather_attention(q, k, v, nbr, edge)
-        return nn.Dense(self.d, use_bias=False, name="out")(o.reshape(c, self.d))
+        return nn.Dense(self.d, use_bias=False, dtype=self.dtype, name="out")(o.reshape(c, self.d))
 
 
 class RobotAttention(nn.Module):

@@ -6,6 +6,8 @@ belief features [G, d], ``predict_noise`` runs the noise model.
 
 from __future__ import annotations
 
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -20,13 +22,14 @@ from dare_jax.model.schedule import cosine_schedule
 
 class DarePolicy(nn.Module):
     cfg: ModelConfig
+    dtype: Any = jnp.float32  # the encoder's matmul compute type (training may use bfloat16)
 
     def setup(self):
-        self.encoder = GraphEncoder(self.cfg)
+        self.encoder = GraphEncoder(self.cfg, dtype=self.dtype)
         self.noise = NoiseModel(self.cfg)
 
     def encode(self, g: FlatGraph):
-        return self.encoder(g)
+        return self.encoder(g).astype(jnp.float32)
 
     def predict_noise(self, x, k, cond, train: bool = False):
         return self.noise(x, k, cond, train)

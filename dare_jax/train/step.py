@@ -62,9 +62,10 @@ def init_state(params, tc: TrainConfig, key: jax.Array, lr: float | None = None)
                       lr=jnp.float32(tc.lr if lr is None else lr))
 
 
-def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_keys, train: bool):
+def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_keys, train: bool,
+                    dtype=jnp.float32):
     """Loss of each sample of one pack: actions [b, Tp, A], sample_keys [b]."""
-    model = DarePolicy(mc)
+    model = DarePolicy(mc, dtype)
     ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
     feats = model.apply({"params": params}, pack, method=DarePolicy.encode)
     cond = feats.reshape(actions.shape[0], mc.obs_horizon, -1)
@@ -81,17 +82,18 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
     return jax.vmap(one)(actions, cond, sample_keys)
 
 
-def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True):
+def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True, dtype=jnp.float32):
     """Mean loss over D packs [D, ...] with actions [D, b, Tp, A]."""
     d, b = actions.shape[:2]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(d * b)).reshape(d, b)
-    losses = jax.vmap(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train))(packs, actions, keys)
+    losses = jax.vmap(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train, dtype))(packs, actions, keys)
     return losses.mean()
 
 
 def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs: FlatGraph, actions):
     key = jax.random.fold_in(state.key, state.step)
-    loss, grads = jax.value_and_grad(lambda p: batch_loss(mc, p, packs, actions, key))(state.params)
+    dtype = jnp.dtype(tc.compute_dtype)
+    loss, grads = jax.value_and_grad(lambda p: batch_loss(mc, p, packs, actions, key, True, dtype))(state.params)
     updates, opt_state = make_tx(tc).update(grads, state.opt_state, state.params)
     updates = jax.tree_util.tree_map(lambda u: u * state.lr, updates)
     params = optax.apply_updates(state.params, updates)
