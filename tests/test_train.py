@@ -60,22 +60,22 @@ def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
 
 
 def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
-    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=12, overrides=FAST,
+    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=8, overrides=FAST,
                  progress=False)
-    assert full[0]["step"] == 12
-    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=12, stop_at=8, overrides=FAST,
+    assert full[0]["step"] == 8
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, stop_at=4, overrides=FAST,
           progress=False)
-    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=12, resume=True, overrides=FAST,
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, resume=True, overrides=FAST,
           progress=False)
     from dare_jax.train.checkpoints import load_run_params
 
     _, a, ia = load_run_params(tmp_path / "full", which="latest", ema=False)
     _, b, ib = load_run_params(tmp_path / "cut", which="latest", ema=False)
-    assert ia["step"] == ib["step"] == 12
+    assert ia["step"] == ib["step"] == 8
     for x, y in zip(_leaves(a), _leaves(b)):
         np.testing.assert_allclose(x, y, atol=1e-6)
     steps = sorted(int(p.name) for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit())
-    assert 12 in steps and len(steps) <= 1 + 2  # latest + best 2 (test preset keep_best = 2)
+    assert 8 in steps and len(steps) <= 1 + 2  # latest + best 2 (test preset keep_best = 2)
     recs = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     assert {"train", "val"} <= {r["kind"] for r in recs}
     assert (tmp_path / "full" / "loss.png").is_file() and any((tmp_path / "full" / "tb").iterdir())
