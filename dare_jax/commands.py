@@ -171,8 +171,12 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
 
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
-           which: str = "best") -> None:
-    """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``)."""
+           which: str = "best", card: bool = True, eval_results: Path | None = None) -> None:
+    """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
+
+    Also writes a model card beside it (OUT with .md: corpus, config, steps, samples seen,
+    hardware, wall time, validation loss, the commands; ``--eval-results results.json``
+    adds an evaluation table)."""
     from dare_jax.cli import _setup_jax
 
     _setup_jax()
@@ -188,6 +192,10 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
             "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
             "data": raw.get("data"), "metrics": info.get("metrics")}
     path = export_params(params, mc, cfg, out, meta)
+    if card:
+        from dare_jax.train.card import write_card
+
+        write_card(path.with_suffix(".md"), run, path, meta, eval_results)
     print(json.dumps({"out": str(path), "bytes": path.stat().st_size, **meta}))
 
 

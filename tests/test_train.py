@@ -77,6 +77,12 @@ def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
     steps = sorted(int(p.name) for p in (tmp_path / "full" / "checkpoints").iterdir() if p.name.isdigit())
     assert 8 in steps and len(steps) <= 1 + 2  # latest + best 2 (test preset keep_best = 2)
     recs = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    from dare_jax.train.checkpoints import best_step, manager
+
+    mgr = manager(tmp_path / "full", 2)
+    assert all(mgr.metrics(s) is not None for s in steps)
+    vals = {r["step"]: r["val_loss"] for r in recs if r["kind"] == "val"}
+    assert best_step(mgr) == min(vals, key=vals.get)  # the best validation step is kept
     assert {"train", "val"} <= {r["kind"] for r in recs}
     assert (tmp_path / "full" / "loss.png").is_file() and any((tmp_path / "full" / "tb").iterdir())
 

@@ -22,8 +22,9 @@ def manager(run: Path, keep_best: int) -> ocp.CheckpointManager:
         cm.LatestN(n=1),
         cm.BestN(get_metric_fn=lambda m: -float(m["val_loss"]), n=keep_best, keep_checkpoints_without_metrics=False),
     ])
-    opts = ocp.CheckpointManagerOptions(preservation_policy=policy, enable_async_checkpointing=False,
-                                        create=True)
+    # best_fn makes orbax store each checkpoint's metrics (the policy ranks by them)
+    opts = ocp.CheckpointManagerOptions(preservation_policy=policy, best_fn=lambda m: float(m["val_loss"]),
+                                        best_mode="min", enable_async_checkpointing=False, create=True)
     return ocp.CheckpointManager(Path(run).absolute() / "checkpoints", options=opts)
 
 

@@ -1,0 +1,84 @@
+"""The model card written beside exported weights: what the weights are and how to remake them."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+
+from dare_jax.data.corpus import corpus_info
+
+
+def training_time(run: Path, gap_s: float = 600.0) -> dict:
+    """Wall time from the run's log: the sum of intervals between records shorter than
+    ``gap_s`` (a stop and a later resume leave a gap that is not counted), and sessions."""
+    f = Path(run) / "metrics.jsonl"
+    recs = [json.loads(x) for x in f.read_text().splitlines() if x.strip()] if f.is_file() else []
+    times = sorted(r["time"] for r in recs)
+    total, sessions = 0.0, 1 if times else 0
+    for a, b in zip(times, times[1:]):
+        if b - a < gap_s:
+            total += b - a
+        else:
+            sessions += 1
+    return {"wall_s": round(total, 1), "sessions": sessions}
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
+    import jax
+
+    cfg = json.loads((Path(run) / "config.json").read_text())
+    recs = [json.loads(x) for x in (Path(run) / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    vals = [r for r in recs if r["kind"] == "val"]
+    rolls = [r for r in recs if r["kind"] == "rollout"]
+    train_recs = [r for r in recs if r["kind"] == "train"]
+    info = corpus_info([Path(p) for p in cfg["data"]])
+    t = training_time(run)
+    mc, tc = cfg["model"], cfg["train"]
+    lines = [
+        f"# DARE weights: `{weights.name}`", "",
+        f"Exported from `{run}` at step {meta['step']} ({'EMA' if meta['ema'] else 'raw'} weights, "
+        f"{meta['which']} checkpoint by validation loss).", "",
+        "| | |", "|---|---|",
+        f"| config | `{cfg['preset']}` preset: d {mc['d_model']} encoder x {mc['enc_layers']} layers, "
+        f"d {mc['noise_d']} noise model x {mc['noise_layers']} layers, K = {mc['diffusion_steps']} |",
+        f"| corpus | {', '.join(cfg['data'])}: {info.get('episodes')} episodes, {info.get('steps')} steps "
+        f"(ground-truth planner on DARE train maps, first 100 left out, random starts) |",
+        f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
+        f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
+        f"| samples seen | {meta['step'] * tc['batch_size']} |",
+        f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
+        f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
+        f"| validation loss (EMA) | {vals[-1]['val_loss']:.4f} at step {vals[-1]['step']} |" if vals else "| validation loss | - |",
+        f"| last train loss | {train_recs[-1]['loss']:.4f} |" if train_recs else "| last train loss | - |",
+    ]
+    if rolls:
+        r = rolls[-1]
+        lines.append(f"| closed-loop check | step {r['step']}: {r.get('rollout_success', 0):.0%} of "
+                     f"{r.get('rollout_episodes')} episodes finished, {r.get('rollout_distance_m', float('nan')):.1f} m |")
+    lines += ["", "## Reproduce", "", "```bash",
+              f"dare-jax demos --maps ../shared/dare_maps/train --skip-maps 100 --episodes 4000 --seed 0 --out corpora/train4000 --workers 4",
+              f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
+              f"  # add --resume after a stop",
+              f"dare-jax export {run} --out {weights}", "```", ""]
+    if eval_results and Path(eval_results).is_file():
+        table = Path(eval_results).with_name("table.md")
+        lines += ["## Evaluation", ""]
+        if table.is_file():
+            lines += [table.read_text(), ""]
+        res = json.loads(Path(eval_results).read_text())
+        lines += [f"Maps: {res['config']['maps']} ({res['config']['n_maps']}), seed {res['config']['seed']}, "
+                  f"step cap {res['config']['max_steps']}.", ""]
+    path.write_text("\n".join(lines))
+    return path
