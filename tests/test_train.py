@@ -60,12 +60,13 @@ def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
 
 
 def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
-    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=8, overrides=FAST,
+    aug = {**FAST, "augment": True}  # symmetry augmentation is part of the exact stream too
+    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=8, overrides=aug,
                  progress=False)
     assert full[0]["step"] == 8
-    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, stop_at=4, overrides=FAST,
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, stop_at=4, overrides=aug,
           progress=False)
-    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, resume=True, overrides=FAST,
+    train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, resume=True, overrides=aug,
           progress=False)
     from dare_jax.train.checkpoints import load_run_params
 

@@ -866,14 +866,15 @@ class CorpusReader:
         return d
 
     # -- samples
-    def samples(self, ids) -> dict:
-        """The samples with reader positions ``ids`` (0 .. len-1 as in ``sample_index``) as a batch."""
+    def samples(self, ids, syms=None) -> dict:
+        """The samples with reader positions ``ids`` (0 .. len-1 as in ``sample_index``) as a
+        batch; ``syms`` (int per sample) applies lattice symmetries (``data.symmetry``)."""
         ids = np.asarray(ids, np.int64).reshape(-1)
         if ids.size and (ids.min() < 0 or ids.max() >= len(self._s_t)):
             raise DareError(f"sample ids must lie in 0..{len(self._s_t) - 1}")
-        return self._gather(ids)
+        return self._gather(ids, syms)
 
-    def _gather(self, ids: np.ndarray) -> dict:
+    def _gather(self, ids: np.ndarray, syms=None) -> dict:
         cfg = self.cfg
         n, kk = cfg.n_nodes, cfg.n_neighbours
         b = len(ids)
@@ -903,6 +904,11 @@ class CorpusReader:
             action[m] = d["action"][act_row[m]]
         action = np.where(ai < T[:, None], action, self._stay)
         edge_mask = np.unpackbits(edges, axis=-1, count=n * kk).view(np.bool_).reshape(b, to, n, kk)
+        if syms is not None:
+            from dare_jax.data import symmetry
+
+            valid, util, guide, edge_mask, robot, action = symmetry.apply(
+                np.asarray(syms).reshape(-1), valid, util, guide, edge_mask, robot, action, cfg)
         return {
             "node_features": node_features(valid, util, guide, robot, cfg),
             "node_mask": valid,

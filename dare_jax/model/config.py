@@ -83,6 +83,7 @@ class TrainConfig:
     log_every: int = 50
     node_bucket: int = 256  # packed node capacity is rounded up to a multiple of this
     compute_dtype: str = "float32"  # "bfloat16": mixed precision for the encoder's matmuls
+    augment: bool = False  # a random lattice symmetry (rotation / flip) per training sample
 
     def __post_init__(self):
         for name in ("batch_size", "steps", "val_every", "ckpt_every", "log_every", "node_bucket",

@@ -47,8 +47,9 @@ class Prefetcher:
     """
 
     def __init__(self, reader: CorpusReader, batch_size: int, seed: int, start: int, n_dev: int,
-                 bucket: int, depth: int = 3):
+                 bucket: int, depth: int = 3, augment: bool = False):
         self.reader, self.n_dev, self.bucket = reader, n_dev, bucket
+        self.augment, self.seed, self.index = augment, seed, start
         self._ids = reader.batch_ids(batch_size, epochs=None, shuffle=True, seed=seed)
         for _ in range(start):
             next(self._ids)
@@ -63,7 +64,14 @@ class Prefetcher:
             for ids in self._ids:
                 if self._stop.is_set():
                     return
-                batch = self.reader.samples(ids)
+                syms = None
+                if self.augment:  # a function of (seed, batch index): resumes exactly
+                    from dare_jax.data.symmetry import n_symmetries
+
+                    rng = np.random.default_rng([self.seed, self.index, 7])
+                    syms = rng.integers(0, n_symmetries(self.reader.cfg), len(ids))
+                self.index += 1
+                batch = self.reader.samples(ids, syms)
                 need = int(batch["node_mask"].reshape(self.n_dev, -1).sum(-1).max())
                 if need > self.capacity:  # grow by >= 10% so that growth recompiles rarely
                     self.capacity = capacity_for(max(need, int(self.capacity * 1.1)), self.bucket, self.reader.cfg)

@@ -118,9 +118,13 @@ class RunLog:
             self._tb = None
 
     def write(self, kind: str, step: int, values: dict) -> None:
-        rec = {"kind": kind, "step": int(step), "time": round(time.time(), 3),
-               **{k: (float(v) if isinstance(v, (float, np.floating, np.ndarray, jax.Array, int)) else v)
-                  for k, v in values.items()}}
+        def num(v):
+            if isinstance(v, (float, np.floating, np.ndarray, jax.Array, int)):
+                v = float(v)
+                return v if math.isfinite(v) else None  # JSON has no NaN
+            return v
+
+        rec = {"kind": kind, "step": int(step), "time": round(time.time(), 3), **{k: num(v) for k, v in values.items()}}
         self._f.write(json.dumps(rec) + "\n")
         self._f.flush()
         if self._tb is not None:
@@ -307,7 +311,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
             last_val[i] = float(v[i]) if v is not None else math.nan
             ckpt.save(m, run_index(states, i), {"val_loss": last_val[i] if v is not None else 0.0})
 
-    feed = Prefetcher(train_r, tc.batch_size, data_seed, start, n_dev, tc.node_bucket)
+    feed = Prefetcher(train_r, tc.batch_size, data_seed, start, n_dev, tc.node_bucket, augment=tc.augment)
     t0 = time.perf_counter()
     bar = tqdm(total=end, initial=start, desc=f"train {runs[0].out.name}" + (f" (+{len(runs) - 1})" if len(runs) > 1 else ""),
                unit="step", dynamic_ncols=True, disable=not progress)
