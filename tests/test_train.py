@@ -193,3 +193,20 @@ def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path):
     w1 = [r for r in rows if r["lr"] == 1e-3 and r["seed"] == 0][0]
     _, e, _ = load_run_params(Path(w1["run"]), which="latest", ema=False)
     assert max(float(np.abs(x - y).max()) for x, y in zip(_leaves(c), _leaves(e))) > 1e-4
+
+
+def test_runs_written_before_new_config_fields_still_resume(tmp_path):
+    from dare_jax.model.config import preset
+    from dare_jax.train.loop import CONFIG_FILE, _check_config
+    from tests.helpers import TINY
+
+    mc, tc = preset("test")
+    want = {"preset": "test", "model": mc.to_dict(), "train": tc.to_dict(), "env": TINY.to_dict(), "seed": 0, "lr": tc.lr}
+    old = json.loads(json.dumps(want))
+    del old["train"]["augment"], old["train"]["compute_dtype"]  # a run folder from before these fields
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(old))
+    _check_config(tmp_path, want)
+    old["train"]["lr"] = 0.5
+    (tmp_path / CONFIG_FILE).write_text(json.dumps(old))
+    with pytest.raises(DareError, match="another train"):
+        _check_config(tmp_path, want)

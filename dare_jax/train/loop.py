@@ -94,6 +94,13 @@ def run_index(states, r: int):
 
 def _check_config(run: Path, want: dict) -> None:
     have = json.loads((run / CONFIG_FILE).read_text())
+    # fields added to the configs since the run was written take their defaults
+    for key, cls in (("model", ModelConfig), ("train", TrainConfig), ("env", EnvConfig)):
+        if isinstance(have.get(key), dict):
+            try:
+                have[key] = cls(**have[key]).to_dict() if cls is EnvConfig else cls.from_dict(have[key]).to_dict()
+            except (TypeError, DareError, ValueError):
+                pass
     for key in ("model", "train", "env", "seed", "lr"):
         if have.get(key) != want.get(key):
             diff = ""
