@@ -36,26 +36,8 @@ class OnboardError(ValueError):
     """Input the onboard planner cannot use; the message names the input and the problem."""
 
 
-def line_cells(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:
-    """The authors' 4-connected Bresenham walk from (x0, y0) to (x1, y1), both included
-    (a copy of ``dare_jax.env.lines.line_cells``)."""
-    dx, dy = abs(x1 - x0), abs(y1 - y0)
-    x, y = x0, y0
-    error = dx - dy
-    x_inc = 1 if x1 > x0 else -1
-    y_inc = 1 if y1 > y0 else -1
-    dx *= 2
-    dy *= 2
-    cells = [(x, y)]
-    while not (x == x1 and y == y1):
-        if error > 0:
-            x += x_inc
-            error -= dy
-        else:
-            y += y_inc
-            error += dx
-        cells.append((x, y))
-    return cells
+# the authors' 4-connected Bresenham walk; dare_jax.env.lines imports only NumPy
+from dare_jax.env.lines import line_cells  # noqa: E402,F401
 
 
 # ---- static tables ---------------------------------------------------------------------------
