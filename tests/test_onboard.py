@@ -139,7 +139,7 @@ def test_import_and_plan_without_jax(weights, tmp_path):
         grid = np.load({str(tmp_path / "grid.npy")!r})
         wp = p.plan(grid, 0.4, (-{x} * 0.4, -{y} * 0.4), (0.2, 0.2))
         wp2 = p.plan(grid, 0.4, (-{x} * 0.4, -{y} * 0.4), (0.2, 0.2))
-        assert wp.shape == (8, 2) and np.isfinite(wp).all()
+        assert wp.shape == (7, 2) and np.isfinite(wp).all()
         bad = [m for m in sys.modules if m.split(".")[0] in BLOCKED]
         assert not bad, bad
         print("ok", wp[0].tolist())

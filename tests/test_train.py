@@ -158,7 +158,7 @@ def test_dare_planner_explores_in_batched_rollouts():
     assert np.asarray(tr.accepted).all()  # the fallback keeps every hop on an edge
     assert int(np.asarray(st.refused).sum()) == 0
     plan = np.asarray(tr.plan)
-    assert (plan[:, :, 0] >= 0).all() and (plan[:, :, 8:] == -1).all()
+    assert (plan[:, :, 0] >= 0).all() and (plan[:, :, 7:] == -1).all()
     # same keys, same episode; other keys, another one
     st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
     np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
@@ -210,3 +210,29 @@ def test_runs_written_before_new_config_fields_still_resume(tmp_path):
     (tmp_path / CONFIG_FILE).write_text(json.dumps(old))
     with pytest.raises(DareError, match="another train"):
         _check_config(tmp_path, want)
+
+
+def test_dare_executes_the_current_steps_hop_not_the_last_one():
+    """Token 0 of a sample re-predicts the hop of step t-1 (SPEC "Training samples"); the
+    planner executes token To - 1, falling back on the directions of the hops after it."""
+    import jax.numpy as jnp
+
+    from dare_jax.planners.dare import choose_hop
+    from tests.helpers import TINY
+
+    d = 2 * TINY.neighbour_radius + 1
+
+    def code(k):
+        x = -np.ones(2 * d, np.float32)
+        x[k % d], x[d + k // d] = 1.0, 1.0
+        return x
+
+    east, north, west = 13, 7, 11  # (dy + 2) * 5 + dx + 2
+    x = jnp.asarray(np.stack([code(west), code(north), code(east)] + [code(east)] * 5))
+    edges = np.zeros(TINY.n_neighbours, bool)
+    edges[[east, north, west]] = True
+    k, hops, ok = choose_hop(x, jnp.asarray(edges), TINY, obs_horizon=2)
+    assert int(k) == north and bool(ok) and hops.shape == (7,) and int(hops[1]) == east
+    edges[north] = False  # not an edge: the best match of (north, east, east) among the rest
+    k, _, ok = choose_hop(x, jnp.asarray(edges), TINY, obs_horizon=2)
+    assert not bool(ok) and int(k) == east

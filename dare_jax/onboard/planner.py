@@ -5,15 +5,16 @@
     planner = OnboardPlanner.from_file("weights.npz", seed=0)
     planner.reset()                       # a new episode: the next pose anchors the lattice
     while exploring:
-        wps = planner.plan(grid, resolution, origin, robot_xy)   # [Tp, 2] metres, map frame
+        wps = planner.plan(grid, resolution, origin, robot_xy)   # [Tp - To + 1, 2] metres, map frame
         drive_to(wps[0])
 
 ``grid`` follows ROS ``nav_msgs/OccupancyGrid``: integer array [rows = y, cols = x], -1
 unknown, 0..100 occupancy; a cell is free at <= ``free_threshold``, occupied at >=
 ``occupied_threshold``, unknown in between. ``origin`` is the world (x, y) of cell (0, 0)'s
 corner. Each call builds the graph (``onboard.graph``), encodes it, denoises
-``pred_horizon`` hops with DDIM, and returns the hops as node positions (cell centres);
-the first is always an edge of the robot's node (when the decoded hop is not, the
+``pred_horizon`` hops with DDIM (those of steps t-1 .. t+6: token 0 re-predicts the hop
+already taken), and returns the hops from the current step on as node positions (cell
+centres); the first is always an edge of the robot's node (when the decoded hop is not, the
 neighbour best matching the next 3 hops' directions, as ``planners.dare.fallback_choice``).
 State kept between calls: the lattice anchor, the previous belief feature (observation
 horizon 2; the first call repeats its own), the visited nodes and the sampling RNG.
@@ -69,7 +70,7 @@ def _metres_in_cells(metres: float, res: float, what: str, whole: bool) -> float
 
 
 class OnboardPlanner:
-    """DARE on a robot: ``plan(grid, resolution, origin, robot_xy) -> waypoints [Tp, 2]``."""
+    """DARE on a robot: ``plan(grid, resolution, origin, robot_xy) -> waypoints [Tp - To + 1, 2]``."""
 
     def __init__(self, arrays: dict, manifest: dict, *, node_resolution: float | None = None,
                  utility_range: float | None = None, sensor_range: float | None = None,
@@ -187,7 +188,7 @@ class OnboardPlanner:
         return int(xs[i] + x0), int(ys[i] + y0)
 
     def plan(self, grid, resolution: float, origin, robot_xy, noise: np.ndarray | None = None) -> np.ndarray:
-        """Waypoints float64[Tp, 2]: world (x, y) of the nodes after each predicted hop (the
+        """Waypoints float64[Tp - To + 1, 2]: world (x, y) of the nodes after each predicted hop (the
         first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A]."""
         t0 = time.perf_counter()
         try:
@@ -214,7 +215,7 @@ class OnboardPlanner:
         t2 = time.perf_counter()
         prev = feat if self.prev_feature is None else self.prev_feature
         x = self.policy.sample(np.stack([prev, feat]), noise=noise, rng=self.rng)
-        hops = decode_hops(x, self.radius)
+        hops = decode_hops(x, self.radius)[self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
         decoded = int(hops[0])
         ok = bool(g.edge[g.robot, decoded])
         k = decoded if ok else fallback_choice(hops, g.edge[g.robot], g.offsets, settings.self_slot)

@@ -2,11 +2,13 @@
 
 Each step: the robot belief feature of the new graph (the previous step's feature comes
 from the planner state; the first step repeats its own), ``pred_horizon`` hops sampled by
-DDIM (or DDPM) with noise keyed per episode, the first executed. When the decoded first
-hop is not an edge of the robot's node, the neighbour whose direction best matches the
-next 3 predicted hops (weighted mean absolute angle, weights 3, 2, 1; "stay" hops carry no
-direction and are left out) is taken instead. The whole predicted path (up to 8 hops,
-clipped to the lattice) is the drawn plan.
+DDIM (or DDPM) with noise keyed per episode. The hops are those of steps t-1 .. t+6 (SPEC
+"Training samples"), so the executed hop is token ``obs_horizon - 1`` (Chi et al.'s
+``start = To - 1``); token 0 re-predicts the hop already taken. When the decoded hop is
+not an edge of the robot's node, the neighbour whose direction best matches the next 3
+predicted hops (weighted mean absolute angle, weights 3, 2, 1; "stay" hops carry no
+direction and are left out) is taken instead. The predicted path from the current step on
+(up to 7 hops, clipped to the lattice) is the drawn plan.
 """
 
 from __future__ import annotations
@@ -55,6 +57,17 @@ def fallback_choice(hops: jax.Array, edges: jax.Array, cfg: EnvConfig) -> jax.Ar
     return jnp.where(ok.any(), k, lattice.self_slot(cfg)).astype(jnp.int32)
 
 
+def choose_hop(x: jax.Array, robot_edge: jax.Array, cfg: EnvConfig, obs_horizon: int):
+    """(neighbour index to execute, hops from the current step on with it first, decoded ok).
+
+    ``x`` [Tp, A] are the hops of steps t-1 .. t+Tp-2: the current step's is token
+    ``obs_horizon - 1``."""
+    hops = decode_hops(x, cfg.neighbour_radius)[obs_horizon - 1:]
+    ok = robot_edge[hops[0]]
+    k = jnp.where(ok, hops[0], fallback_choice(hops, robot_edge, cfg))
+    return k, hops.at[0].set(k), ok
+
+
 def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int = PLAN_LEN) -> jax.Array:
     """Lattice slots along the predicted hops (stopping at the lattice edge), -1 padded."""
     off = jnp.asarray(lattice.neighbour_offsets(cfg))
@@ -99,11 +112,8 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
                                method=DarePolicy.predict_noise)
 
         x = sample(eps_fn, k_s, (1, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)[0]
-        hops = decode_hops(x, r)
-        ok = o.robot_edge[hops[0]]
-        k = jnp.where(ok, hops[0], fallback_choice(hops, o.robot_edge, cfg))
+        k, hops, ok = choose_hop(x, o.robot_edge, cfg, mc.obs_horizon)
         target = o.robot_nbr[k]
-        hops = hops.at[0].set(k)
         plan = plan_slots(o.robot, hops, cfg)
         return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32)), plan
