@@ -140,10 +140,27 @@ BENCH["expert"] = bench_expert
 
 # ---- training, export ----------------------------------------------------------------------------
 
+def parse_overrides(items) -> dict:
+    """``["lr=1e-3", "augment=true", "prediction=sample"]`` -> a dict (JSON values, else strings)."""
+    out = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        if not eq or not key:
+            raise DareError(f"--set takes FIELD=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = val
+    return out
+
+
 def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = None, seed: int = 0,
           resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
-          rollout_maps: str | None = None, rollout_every: int | None = None) -> None:
+          rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
     """Train the DARE policy on a corpus (``--config paper|cpu|test``); resumable with ``--resume``.
+
+    ``--set FIELD=VALUE ...`` overrides model or training config fields of the preset (for
+    example ``--set prediction=sample augment=true dropout=0``); the run folder records them.
 
     Data-parallel over all devices (``DARE_JAX_CPU_DEVICES=N`` splits the CPU; on several
     hosts launch one process per host with ``DARE_JAX_DISTRIBUTED=1`` and JAX's usual
@@ -160,7 +177,7 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
     from dare_jax.model.config import preset
 
     _, tc = preset(config)
-    overrides = {}
+    overrides = parse_overrides(set)
     if batch is not None:
         overrides["batch_size"] = batch
     if rollout_every is not None:

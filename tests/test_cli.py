@@ -117,3 +117,15 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     assert rc == 1 and "not a training run folder" in err
     rc, _, err = run(capsys, "evaluate", "--planners", "dare", "--maps", "generated:1:0")
     assert rc == 1 and "needs weights" in err
+    # --set overrides preset fields and the run folder records them; unknown fields are named
+    x0 = tmp_path / "x0"
+    rc, out, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(x0), "--config", "test",
+                       "--steps", "2", "--batch", "4", "--rollout-every", "0", "--set", "prediction=sample", "dropout=0")
+    assert rc == 0, err
+    res = json.loads(out.strip().splitlines()[-1])
+    assert 0.0 <= res["val_hop_acc"] <= 1.0
+    conf = json.loads((x0 / "config.json").read_text())
+    assert conf["model"]["prediction"] == "sample" and conf["model"]["dropout"] == 0
+    rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config", "test",
+                     "--steps", "2", "--set", "nosuch=1")
+    assert rc == 1 and "nosuch" in err

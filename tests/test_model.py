@@ -148,6 +148,30 @@ def test_samplers_recover_x0_with_an_oracle(method):
     np.testing.assert_allclose(np.asarray(out), np.asarray(x0), atol=1e-4)
 
 
+@pytest.mark.parametrize("method", ["ddpm", "ddim"])
+def test_sample_prediction_is_turned_into_epsilon(method):
+    """prediction="sample": a model that outputs the clean sample itself lands on it, in
+    JAX and in the NumPy onboard sampler."""
+    from dare_jax.model.diffusion import as_epsilon
+    from dare_jax.onboard.model import ddim_sample as np_ddim
+
+    k = 50
+    ac = cosine_schedule(k)["alphas_cumprod"]
+    x0 = np.random.default_rng(1).uniform(-0.9, 0.9, (3, 8, 10)).astype(np.float32)
+    assert np.allclose(as_epsilon(x0, x0, 3, ac, "epsilon"), x0)
+
+    def model(x, t):
+        return as_epsilon(jnp.asarray(x0), x, t, ac, "sample")
+
+    key = jax.random.key(0)
+    out = ddpm_sample(model, key, x0.shape, k) if method == "ddpm" else ddim_sample(model, key, x0.shape, k, 10)
+    np.testing.assert_allclose(np.asarray(out), x0, atol=1e-4)
+    if method == "ddim":
+        got = np_ddim(lambda x, t: np.asarray(model(jnp.asarray(x), t)), ac, 10, x0.shape,
+                      rng=np.random.default_rng(0))
+        np.testing.assert_allclose(got, x0, atol=1e-4)
+
+
 def test_noise_model_is_causal_in_actions(batch):
     g = _pack(batch)
     params = init_params(MC, jax.random.key(4), g)

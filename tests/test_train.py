@@ -140,6 +140,31 @@ def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
         load_weights(tmp_path / "junk.npz", TINY)
 
 
+def test_export_folds_coord_scale_into_the_embedding(tmp_path):
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from dare_jax.model.config import preset
+    from dare_jax.model.export import export_params, load_weights
+    from dare_jax.model.policy import DarePolicy
+    from dare_jax.train.loop import _sample_graph, new_states
+    from tests.helpers import TINY
+
+    mc, tc = preset("test")
+    mc = dataclasses.replace(mc, coord_scale=24.0)
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
+    g = _sample_graph(mc, TINY, 32)
+    rng = np.random.default_rng(0)
+    g = g.replace(feats=jnp.asarray(rng.normal(0, 0.05, g.feats.shape), jnp.float32))
+    mc2, p2, _ = load_weights(export_params(params, mc, TINY, tmp_path / "w.npz"), TINY)
+    assert mc2.coord_scale == 1.0 and mc2 == dataclasses.replace(mc, coord_scale=1.0)
+    want = DarePolicy(mc).apply({"params": params}, g, method=DarePolicy.encode)
+    got = DarePolicy(mc2).apply({"params": p2}, g, method=DarePolicy.encode)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5)
+    assert np.abs(np.asarray(want)).max() > 0
+
+
 def test_dare_planner_explores_in_batched_rollouts():
     import jax.numpy as jnp
 

@@ -34,6 +34,13 @@ class ModelConfig:
     # diffusion
     diffusion_steps: int = 100  # K
     ddim_steps: int = 10
+    # what the noise model predicts: "epsilon" (SPEC, the authors) or "sample" (the clean
+    # actions x0, as diffusers' prediction_type="sample"; the samplers turn it into epsilon)
+    prediction: str = "epsilon"
+    # the encoder multiplies the (x, y) features (SPEC: metres / 192, so a 4 m hop is 0.02)
+    # by this before its embedding: the same function class (export folds it into the
+    # embedding), but directions become visible to the optimiser from the first steps
+    coord_scale: float = 1.0
 
     def __post_init__(self):
         for name in ("d_model", "enc_heads", "noise_d", "noise_heads", "enc_layers", "noise_layers",
@@ -46,6 +53,10 @@ class ModelConfig:
             raise DareError(f"ModelConfig.action_dim must be 2 * (2r + 1), got {self.action_dim}")
         if not 0 <= self.dropout < 1 or not 0 <= self.emb_dropout < 1:
             raise DareError("ModelConfig: dropout rates must lie in [0, 1)")
+        if not self.coord_scale > 0:
+            raise DareError(f"ModelConfig.coord_scale must be positive, got {self.coord_scale}")
+        if self.prediction not in ("epsilon", "sample"):
+            raise DareError(f"ModelConfig.prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
         if self.ddim_steps > self.diffusion_steps:
             raise DareError("ModelConfig.ddim_steps cannot exceed diffusion_steps")
 

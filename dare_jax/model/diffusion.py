@@ -18,6 +18,15 @@ import jax.numpy as jnp
 from dare_jax.model.schedule import cosine_schedule, ddim_timesteps
 
 
+def as_epsilon(out: jax.Array, x: jax.Array, t, alphas_cumprod, prediction: str = "epsilon") -> jax.Array:
+    """The noise-model output as epsilon: itself, or (``prediction="sample"``) the epsilon
+    that makes the clipped x0 prediction exact: (x - sqrt(a_t) clip(x0)) / sqrt(1 - a_t)."""
+    if prediction == "epsilon":
+        return out
+    a_t = jnp.asarray(alphas_cumprod)[t]
+    return (x - jnp.sqrt(a_t) * jnp.clip(out, -1.0, 1.0)) / jnp.sqrt(1 - a_t)
+
+
 def _start(k0, shape, x_init):
     if x_init is None:
         return jax.random.normal(k0, shape, jnp.float32)

@@ -53,7 +53,10 @@ class GraphEncoder(nn.Module):
     def __call__(self, g: FlatGraph) -> jnp.ndarray:
         c = self.cfg
         band = band_bias(g.band) if self.attention == "band" else None
-        h = nn.Dense(c.d_model, name="embed")(g.feats)
+        feats = g.feats
+        if c.coord_scale != 1.0:
+            feats = feats * jnp.asarray([c.coord_scale] * 2 + [1.0] * (feats.shape[-1] - 2), feats.dtype)
+        h = nn.Dense(c.d_model, name="embed")(feats)
         for i in range(c.enc_layers):
             h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, self.dtype, name=f"layer{i}")(h, g.nbr, g.edge, band)
         norm = nn.LayerNorm(name="cross_norm1")

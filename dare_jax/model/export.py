@@ -25,8 +25,17 @@ def schedule_record(mc: ModelConfig) -> dict:
 
 
 def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None) -> Path:
-    arrays = flatten(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params)))
-    return write_weights(out, arrays, mc.to_dict(), cfg.to_dict(), schedule_record(mc), meta)
+    """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
+    x and y), so the file's model has coord_scale 1 and any reader computes the same function."""
+    tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
+    if mc.coord_scale != 1.0:
+        import dataclasses
+
+        k = tree["encoder"]["embed"]["kernel"].copy()
+        k[:2] *= np.float32(mc.coord_scale)
+        tree["encoder"]["embed"]["kernel"] = k
+        mc = dataclasses.replace(mc, coord_scale=1.0)
+    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc), meta)
 
 
 def _to_dict(tree):

@@ -40,6 +40,12 @@ class DarePolicy(nn.Module):
         return self.predict_noise(x, k, cond, train)
 
 
+def decode_hops(x: jax.Array, r: int) -> jax.Array:
+    """[..., 2(2r+1)] -> neighbour index k (argmax per axis; k = (dy + r)(2r+1) + dx + r)."""
+    d = 2 * r + 1
+    return (x[..., d:].argmax(-1) * d + x[..., :d].argmax(-1)).astype(jnp.int32)
+
+
 def init_params(cfg: ModelConfig, key: jax.Array, g: FlatGraph) -> dict:
     """Parameters from a sample FlatGraph whose graph count is a multiple of To."""
     b = g.n_graphs // cfg.obs_horizon
@@ -53,7 +59,7 @@ def count_params(params) -> int:
 
 def diffusion_loss(cfg: ModelConfig, params, g: FlatGraph, actions: jax.Array, key: jax.Array,
                    train: bool = True) -> jax.Array:
-    """epsilon-prediction MSE over all action tokens (SPEC): actions float[B, Tp, A] in [-1, 1]."""
+    """MSE over all action tokens of the epsilon (SPEC) or x0 prediction: actions float[B, Tp, A] in [-1, 1]."""
     sched = cosine_schedule(cfg.diffusion_steps)
     ac = jnp.asarray(sched["alphas_cumprod"])
     b = actions.shape[0]
@@ -63,4 +69,4 @@ def diffusion_loss(cfg: ModelConfig, params, g: FlatGraph, actions: jax.Array, k
     a = ac[k][:, None, None]
     x = jnp.sqrt(a) * actions + jnp.sqrt(1 - a) * eps
     pred = DarePolicy(cfg).apply({"params": params}, g, x, k, train, rngs={"dropout": k_d})
-    return jnp.mean((pred - eps) ** 2)
+    return jnp.mean((pred - (actions if cfg.prediction == "sample" else eps)) ** 2)

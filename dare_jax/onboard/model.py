@@ -449,8 +449,15 @@ class Policy:
         tables = self.noise.prepare(cond, self.timesteps)
         if noise is not None:
             noise = np.asarray(noise, F32).reshape(self.mc.pred_horizon, self.mc.action_dim)
-        return ddim_sample(lambda x, t: self.noise.eps(x, t, tables), self.alphas_cumprod, self.ddim_steps,
-                           (self.mc.pred_horizon, self.mc.action_dim), noise, rng)
+        ac = self.alphas_cumprod
+
+        def eps(x, t):
+            out = self.noise.eps(x, t, tables)
+            if self.mc.prediction == "sample":  # x0 prediction (dare_jax.model.diffusion.as_epsilon)
+                out = ((x - np.sqrt(ac[t]) * np.clip(out, -1.0, 1.0)) / np.sqrt(F32(1) - ac[t])).astype(F32)
+            return out
+
+        return ddim_sample(eps, ac, self.ddim_steps, (self.mc.pred_horizon, self.mc.action_dim), noise, rng)
 
 
 def decode_hops(x: np.ndarray, radius: int) -> np.ndarray:

@@ -23,9 +23,10 @@ from dare_jax.config import EnvConfig
 from dare_jax.graph import lattice
 from dare_jax.graph.observation import observe
 from dare_jax.model.config import ModelConfig
-from dare_jax.model.diffusion import sample
+from dare_jax.model.diffusion import as_epsilon, sample
 from dare_jax.model.graph_batch import lattice_graph
-from dare_jax.model.policy import DarePolicy
+from dare_jax.model.policy import DarePolicy, decode_hops  # noqa: F401 (re-exported)
+from dare_jax.model.schedule import cosine_schedule
 from dare_jax.planners.base import PLAN_LEN, Planner
 
 
@@ -35,12 +36,6 @@ class DareState:
     first: jax.Array  # bool no previous step yet
     key: jax.Array
     fallbacks: jax.Array  # int32 steps that needed the direction-matching fallback
-
-
-def decode_hops(x: jax.Array, r: int) -> jax.Array:
-    """[..., 2(2r+1)] -> neighbour index k (argmax per axis; k = (dy + r)(2r+1) + dx + r)."""
-    d = 2 * r + 1
-    return (x[..., d:].argmax(-1) * d + x[..., :d].argmax(-1)).astype(jnp.int32)
 
 
 def fallback_choice(hops: jax.Array, edges: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -91,6 +86,7 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
     steps = mc.ddim_steps if steps is None else int(steps)
     model = DarePolicy(mc)
     r = cfg.neighbour_radius
+    alphas = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
 
     def encode(params, state):
         o = observe(state.graph, cfg)
@@ -108,8 +104,9 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         key, k_s = jax.random.split(ps.key)
 
         def eps_fn(x, t):
-            return model.apply({"params": params}, x, jnp.full((1,), t, jnp.int32), cond,
-                               method=DarePolicy.predict_noise)
+            out = model.apply({"params": params}, x, jnp.full((1,), t, jnp.int32), cond,
+                              method=DarePolicy.predict_noise)
+            return as_epsilon(out, x, t, alphas, mc.prediction)
 
         x = sample(eps_fn, k_s, (1, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)[0]
         k, hops, ok = choose_hop(x, o.robot_edge, cfg, mc.obs_horizon)

@@ -61,6 +61,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {vals[-1]['val_loss']:.4f} at step {vals[-1]['step']} |" if vals else "| validation loss | - |",
+        f"| open-loop hop accuracy (val, EMA) | {vals[-1]['val_hop_acc']:.1%} (the sampled hop is the expert's) |"
+        if vals and vals[-1].get("val_hop_acc") is not None else "| open-loop hop accuracy | - |",
         f"| last train loss | {train_recs[-1]['loss']:.4f} |" if train_recs else "| last train loss | - |",
     ]
     if rolls:

@@ -34,7 +34,7 @@ from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.model.policy import count_params, init_params
 from dare_jax.train import checkpoints as ckpt
 from dare_jax.train.data import Prefetcher, fixed_batches, pack_batch
-from dare_jax.train.step import TrainState, init_state, make_eval_loss, make_train_step
+from dare_jax.train.step import TrainState, init_state, make_eval_hops, make_eval_loss, make_train_step
 
 CONFIG_FILE = "config.json"
 
@@ -165,9 +165,16 @@ def plot_losses(run: Path) -> Path | None:
     if va:
         ax.plot(*zip(*va), "o-", ms=3, label="validation (EMA)")
     ax.set_xlabel("step")
-    ax.set_ylabel("noise MSE")
+    ax.set_ylabel("diffusion MSE")
     ax.set_yscale("log")
-    ax.legend()
+    ax.legend(loc="upper left")
+    acc = [(r["step"], r["val_hop_acc"]) for r in recs if r["kind"] == "val" and r.get("val_hop_acc") is not None]
+    if acc:
+        ax2 = ax.twinx()
+        ax2.plot(*zip(*acc), "s--", ms=3, color="tab:green", label="hop = expert's (val)")
+        ax2.set_ylabel("open-loop hop accuracy")
+        ax2.set_ylim(0, 1)
+        ax2.legend(loc="upper right")
     ax.set_title(run.name)
     fig.tight_layout()
     out = run / "loss.png"
@@ -239,6 +246,9 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     mc, tc = preset(config)
     if overrides:
         mfields = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = set(overrides) - mfields - {f.name for f in dataclasses.fields(TrainConfig)}
+        if unknown:
+            raise DareError(f"unknown config fields {sorted(unknown)} (ModelConfig or TrainConfig fields)")
         mc = dataclasses.replace(mc, **{k: v for k, v in overrides.items() if k in mfields})
         tc = dataclasses.replace(tc, **{k: v for k, v in overrides.items() if k not in mfields})
     if steps is not None:
@@ -296,20 +306,24 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     put = device_putter(batch_sharding())
     step_fn = make_train_step(mc, tc)
     eval_fn = make_eval_loss(mc)
+    hops_fn = make_eval_hops(mc)
     logs = [RunLog(r.out) for r in runs]
     roll_maps = rollout_maps if rollout_maps is not None else default_rollout_maps(manifests)
     last_val = [math.nan] * len(runs)
+    last_acc = [math.nan] * len(runs)
 
     def validate(step):
         if val is None:
             return None
-        tot = np.zeros(len(runs))
+        tot, hits = np.zeros(len(runs)), np.zeros(len(runs))
         for packs, actions in val:
-            tot += np.asarray(eval_fn(states.ema, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions),
-                                      jax.random.key(1)))
-        v = tot / len(val)
+            g, a = FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions)
+            tot += np.asarray(eval_fn(states.ema, g, a, jax.random.key(1)))
+            hits += np.asarray(hops_fn(states.ema, g, a, jax.random.key(2)))
+        v, h = tot / len(val), hits / len(val)
         for i, log in enumerate(logs):
-            log.write("val", step, {"val_loss": v[i]})
+            log.write("val", step, {"val_loss": v[i], "val_hop_acc": h[i]})
+            last_acc[i] = float(h[i])
         return v
 
     def checkpoint(step):
@@ -362,5 +376,5 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     for i, r in enumerate(runs):
         plot_losses(r.out)
         out.append({"run": str(r.out), "step": step, "samples_seen": step * tc.batch_size, "params": n_params,
-                    "val_loss": last_val[i], "wall_s": round(wall, 1), "devices": n_dev, "seed": r.seed, "lr": r.lr})
+                    "val_loss": last_val[i], "val_hop_acc": last_acc[i], "wall_s": round(wall, 1), "devices": n_dev, "seed": r.seed, "lr": r.lr})
     return out

@@ -22,7 +22,8 @@ from flax import struct
 
 from dare_jax.model.config import ModelConfig, TrainConfig
 from dare_jax.model.graph_batch import FlatGraph
-from dare_jax.model.policy import DarePolicy
+from dare_jax.model.diffusion import as_epsilon, ddim_sample
+from dare_jax.model.policy import DarePolicy, decode_hops
 from dare_jax.model.schedule import cosine_schedule
 
 
@@ -77,7 +78,7 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
         x = jnp.sqrt(ac[k]) * a + jnp.sqrt(1 - ac[k]) * eps
         pred = model.apply({"params": params}, x[None], k[None], c[None], train, rngs={"dropout": k_d},
                            method=DarePolicy.predict_noise)[0]
-        return jnp.mean((pred - eps) ** 2)
+        return jnp.mean((pred - (a if mc.prediction == "sample" else eps)) ** 2)
 
     return jax.vmap(one)(actions, cond, sample_keys)
 
@@ -118,3 +119,33 @@ def make_eval_loss(mc: ModelConfig):
         return batch_loss(mc, params, packs, actions, key, train=False)
 
     return jax.jit(jax.vmap(fn, in_axes=(0, None, None, None)))
+
+
+def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
+    """Open-loop agreement with the expert: the fraction of samples whose DDIM-sampled hop
+    for the current step (token To - 1) is the expert's. Validation loss says little about
+    this (the epsilon loss is dominated by the noise levels where the condition hardly
+    matters), so training logs both."""
+    model = DarePolicy(mc)
+    ac = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
+    radius = (mc.action_dim // 2 - 1) // 2
+    d, b = actions.shape[:2]
+
+    def one(g, a, k):
+        cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
+
+        def eps_fn(x, t):
+            out = model.apply({"params": params}, x, jnp.full((b,), t, jnp.int32), cond, method=DarePolicy.predict_noise)
+            return as_epsilon(out, x, t, ac, mc.prediction)
+
+        x = ddim_sample(eps_fn, k, a.shape, mc.diffusion_steps, mc.ddim_steps)
+        t = mc.obs_horizon - 1
+        return jnp.mean(decode_hops(x, radius)[:, t] == decode_hops(a, radius)[:, t])
+
+    return jax.vmap(one)(packs, actions, jax.random.split(key, d)).mean()
+
+
+@functools.lru_cache(maxsize=None)
+def make_eval_hops(mc: ModelConfig):
+    """jit(vmap over runs) of ``hop_accuracy``."""
+    return jax.jit(jax.vmap(functools.partial(hop_accuracy, mc), in_axes=(0, None, None, None)))

@@ -74,7 +74,7 @@ def run_sweep(path: Path, out: Path | None = None, progress: bool = True) -> lis
             summary.append({**p, "group": shape_key or "-", **r})
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    cols = keys + ["val_loss", "step", "samples_seen", "wall_s"]
+    cols = keys + ["val_loss", "val_hop_acc", "step", "samples_seen", "wall_s"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for row in sorted(summary, key=lambda r: r["val_loss"]):
         lines.append("| " + " | ".join(f"{row[c]:.5g}" if isinstance(row[c], float) else str(row[c]) for c in cols) + " |")
