@@ -126,6 +126,11 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     assert 0.0 <= res["val_hop_acc"] <= 1.0
     conf = json.loads((x0 / "config.json").read_text())
     assert conf["model"]["prediction"] == "sample" and conf["model"]["dropout"] == 0
+    rc, out, err = run(capsys, "export", str(x0), "--out", str(tmp_path / "x0.npz"))
+    assert rc == 0, err
+    card = (tmp_path / "x0.md").read_text()  # the card's command remakes this run
+    assert "--steps 2 --batch 4 --set" in card and "prediction=sample" in card and "dropout=0" in card
+    assert "open-loop hop accuracy" in card
     rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config", "test",
                      "--steps", "2", "--set", "nosuch=1")
     assert rc == 1 and "nosuch" in err

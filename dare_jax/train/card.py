@@ -35,6 +35,27 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
+def _changed(cfg: dict) -> str:
+    """The train flags that remake a run's config from its preset (``--steps``, ``--set``)."""
+    from dare_jax.model.config import preset
+
+    mc, tc = preset(cfg["preset"])
+    want = {**mc.to_dict(), **tc.to_dict()}
+    have = {**cfg["model"], **cfg["train"]}
+    diff = {k: v for k, v in have.items() if k in want and want[k] != v}
+    flags = ""
+    if "steps" in diff:
+        flags += f" --steps {diff.pop('steps')}"
+    if "batch_size" in diff:
+        flags += f" --batch {diff.pop('batch_size')}"
+    if cfg.get("lr") not in (None, tc.lr):
+        flags += f" --lr {cfg['lr']}"
+    diff.pop("lr", None)
+    if diff:
+        flags += " --set " + " ".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in diff.items())
+    return flags
+
+
 def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
     import jax
 
@@ -72,7 +93,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
     lines += ["", "## Reproduce", "", "```bash",
               f"dare-jax demos --maps ../shared/dare_maps/train --skip-maps 100 --episodes 4000 --seed 0 --out corpora/train4000 --workers 4",
               f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
-              f"  # add --resume after a stop",
+              f"{_changed(cfg)}  # add --resume after a stop",
               f"dare-jax export {run} --out {weights}", "```", ""]
     if eval_results and Path(eval_results).is_file():
         table = Path(eval_results).with_name("table.md")
