@@ -32,8 +32,8 @@ from dare_jax.graph.observation import observe  # noqa: E402
 from dare_jax.model.config import preset  # noqa: E402
 from dare_jax.model.diffusion import ddim_sample as jax_ddim  # noqa: E402
 from dare_jax.model.export import export_params  # noqa: E402
-from dare_jax.model.graph_batch import as_flat_graph, lattice_graph, pack  # noqa: E402
-from dare_jax.model.policy import DarePolicy, init_params  # noqa: E402
+from dare_jax.model.graph_batch import lattice_graph  # noqa: E402
+from dare_jax.model.policy import DarePolicy, fresh_params  # noqa: E402
 from dare_jax.onboard import model as M  # noqa: E402
 from dare_jax.onboard.graph import GraphSettings, build_graph  # noqa: E402
 from dare_jax.onboard.planner import OnboardError, OnboardPlanner, OnboardWeightsError  # noqa: E402
@@ -46,14 +46,7 @@ TOL = 1e-4
 # ---- fixtures ----------------------------------------------------------------------------------
 
 def make_params(mc, cfg: EnvConfig, seed: int = 0):
-    n = cfg.n_nodes
-    mask = np.zeros((mc.obs_horizon, n), bool)
-    mask[:, :3] = True
-    edges = np.zeros((mc.obs_horizon, n, cfg.n_neighbours), bool)
-    edges[..., cfg.n_neighbours // 2] = True
-    g = as_flat_graph(pack(np.zeros((mc.obs_horizon, n, mc.node_dim), np.float32), mask, edges,
-                           np.zeros(mc.obs_horizon, np.int64), cfg))
-    params = init_params(mc, jax.random.key(seed), g)
+    params = fresh_params(mc, cfg, seed)
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map(
         lambda p: jnp.asarray(np.asarray(p) + 0.05 * rng.standard_normal(p.shape).astype(np.float32)), params)

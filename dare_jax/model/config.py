@@ -11,8 +11,25 @@ import dataclasses
 from dare_jax.errors import DareError
 
 
+class _JsonConfig:
+    """to_dict / from_dict for the config dataclasses (unknown fields are an error)."""
+
+    _kind = "config"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise DareError(f"unknown {cls._kind} fields {sorted(unknown)}")
+        return cls(**d)
+
+
 @dataclasses.dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(_JsonConfig):
+    _kind = "model config"
     # graph encoder (SPEC: d = 256, 6 layers, 4 heads, FFN 512, one cross-attention layer)
     node_dim: int = 5
     d_model: int = 256
@@ -60,20 +77,11 @@ class ModelConfig:
         if self.ddim_steps > self.diffusion_steps:
             raise DareError("ModelConfig.ddim_steps cannot exceed diffusion_steps")
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise DareError(f"unknown model config fields {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(_JsonConfig):
+    _kind = "train config"
     batch_size: int = 256
     steps: int = 150_000
     lr: float = 1e-4
@@ -104,16 +112,6 @@ class TrainConfig:
         if self.lr <= 0:
             raise DareError(f"TrainConfig.lr must be positive, got {self.lr}")
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise DareError(f"unknown train config fields {sorted(unknown)}")
-        return cls(**d)
 
 
 PRESETS: dict[str, tuple[ModelConfig, TrainConfig]] = {

@@ -53,6 +53,19 @@ def init_params(cfg: ModelConfig, key: jax.Array, g: FlatGraph) -> dict:
     return DarePolicy(cfg).init({"params": key}, g, x, jnp.zeros(b, jnp.int32))["params"]
 
 
+def fresh_params(cfg: ModelConfig, env_cfg, seed: int = 0) -> dict:
+    """Initial parameters for an env config, from a stand-in graph pair (3 nodes, self edges)."""
+    from dare_jax.model.graph_batch import as_flat_graph, pack
+
+    n, to = env_cfg.n_nodes, cfg.obs_horizon
+    mask = np.zeros((to, n), bool)
+    mask[:, :3] = True
+    edges = np.zeros((to, n, env_cfg.n_neighbours), bool)
+    edges[..., env_cfg.n_neighbours // 2] = True
+    g = as_flat_graph(pack(np.zeros((to, n, cfg.node_dim), np.float32), mask, edges, np.zeros(to, np.int64), env_cfg))
+    return init_params(cfg, jax.random.key(seed), g)
+
+
 def count_params(params) -> int:
     return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
 

@@ -26,22 +26,12 @@ THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _fresh_weights(config: str, cfg, out: Path, seed: int) -> Path:
-    import jax
-
     from dare_jax.model.config import preset
     from dare_jax.model.export import export_params
-    from dare_jax.model.graph_batch import as_flat_graph, pack
-    from dare_jax.model.policy import init_params
+    from dare_jax.model.policy import fresh_params
 
     mc, _ = preset(config)
-    n = cfg.n_nodes
-    mask = np.zeros((mc.obs_horizon, n), bool)
-    mask[:, :3] = True
-    edges = np.zeros((mc.obs_horizon, n, cfg.n_neighbours), bool)
-    edges[..., cfg.n_neighbours // 2] = True
-    g = as_flat_graph(pack(np.zeros((mc.obs_horizon, n, mc.node_dim), np.float32), mask, edges,
-                           np.zeros(mc.obs_horizon, np.int64), cfg))
-    params = init_params(mc, jax.random.key(seed), g)
+    params = fresh_params(mc, cfg, seed)
     return export_params(params, mc, cfg, out, meta={"note": "freshly initialised (bench)"})
 
 
@@ -94,15 +84,20 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     k = cfg.node_cells
     sx, sy = (int(v) for v in start[0])
     rows, hops = [], 0
-    for i in range(warm_steps + calls):
+
+    def call(keep: bool):
         cell = np.asarray(state.graph.cells)[int(state.node)]
         grid = to_grid(state.belief)
         c0 = time.process_time()
         planner.plan(grid, res, origin, origin + (cell + 0.5) * res)
         cpu = 1e3 * (time.process_time() - c0)
         g = planner.last["graph"]
-        if i >= warm_steps:
+        if keep:
             rows.append(dict(planner.last["timings_ms"], cpu=cpu, nodes=g.n, frontiers=g.n_frontiers))
+        return g
+
+    for i in range(warm_steps + calls):
+        g = call(i >= warm_steps)
         nxt = guidepost_hop(g)
         if nxt is None:
             break
@@ -111,13 +106,7 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
         hops += 1
     if not rows:  # the route ended before warm_steps: time the last frame again
         for _ in range(calls):
-            cell = np.asarray(state.graph.cells)[int(state.node)]
-            grid = to_grid(state.belief)
-            c0 = time.process_time()
-            planner.plan(grid, res, origin, origin + (cell + 0.5) * res)
-            cpu = 1e3 * (time.process_time() - c0)
-            g = planner.last["graph"]
-            rows.append(dict(planner.last["timings_ms"], cpu=cpu, nodes=g.n, frontiers=g.n_frontiers))
+            call(True)
     med = {key: round(statistics.median(r[key] for r in rows), 2) for key in ("graph", "encoder", "sampler", "total")}
     mean = {key: round(statistics.fmean(r[key] for r in rows), 2) for key in ("graph", "encoder", "sampler", "total")}
     return {

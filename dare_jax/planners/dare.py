@@ -85,7 +85,6 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
     steps = mc.ddim_steps if steps is None else int(steps)
     model = DarePolicy(mc)
-    r = cfg.neighbour_radius
     alphas = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
 
     def encode(params, state):

@@ -91,7 +91,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         lines.append(f"| closed-loop check | step {r['step']}: {r.get('rollout_success', 0):.0%} of "
                      f"{r.get('rollout_episodes')} episodes finished, {r.get('rollout_distance_m', float('nan')):.1f} m |")
     lines += ["", "## Reproduce", "", "```bash",
-              f"dare-jax demos --maps ../shared/dare_maps/train --skip-maps 100 --episodes 4000 --seed 0 --out corpora/train4000 --workers 4",
+              "dare-jax demos --maps ../shared/dare_maps/train --skip-maps 100 --episodes 4000 --seed 0 --out corpora/train4000 --workers 4",
               f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
               f"{_changed(cfg)}  # add --resume after a stop",
               f"dare-jax export {run} --out {weights}", "```", ""]
