@@ -20,7 +20,8 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
 
     ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
     ``--weights`` (an exported .npz or a training RUN folder) is what planner ``dare`` runs,
-    with ``--sampler ddim|ddpm`` and ``--ddim-steps``.
+    with ``--sampler ddim|ddpm`` and ``--ddim-steps``; planner ``ariadne`` takes a
+    ``train-rl`` RUN folder there.
     """
     from dare_jax.cli import _setup_jax
 
@@ -36,7 +37,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     cfg = EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint)
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
-    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps}}
+    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps}, "ariadne": {"weights": weights}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
         planner_options=opts)
     print((out / "table.md").read_text())
@@ -282,7 +283,26 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map_spec: A
     print(json.dumps(res, indent=None if json_out else 2))
 
 
+def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, maps: str | None = None,
+             resume: bool = False, stop_at: int | None = None, set: tuple[str, ...] = ()) -> None:
+    """Train the ARiADNE baseline (discrete SAC, ``--config paper|cpu|test``); resumable with ``--resume``.
+
+    ``--steps`` counts iterations (each: every environment hops ``collect_steps`` times, then
+    ``updates`` SAC updates); ``--maps`` a map spec (default: the preset's); ``--set
+    FIELD=VALUE ...`` overrides RLConfig fields; ``--stop-at N`` ends the session at iteration N.
+    """
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.rl.loop import train_rl as run
+
+    res = run(config, out, steps, seed=seed, maps=maps, resume=resume, stop_at=stop_at,
+              overrides=parse_overrides(set), progress=True)
+    print(json.dumps(res))
+
+
 COMMANDS["train"] = train
+COMMANDS["train-rl"] = train_rl
 BENCH["onboard"] = bench_onboard
 COMMANDS["sweep"] = sweep
 COMMANDS["export"] = export

@@ -11,7 +11,7 @@ import dataclasses
 from dare_jax.errors import DareError
 
 
-class _JsonConfig:
+class JsonConfig:
     """to_dict / from_dict for the config dataclasses (unknown fields are an error)."""
 
     _kind = "config"
@@ -28,7 +28,7 @@ class _JsonConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class ModelConfig(_JsonConfig):
+class ModelConfig(JsonConfig):
     _kind = "model config"
     # graph encoder (SPEC: d = 256, 6 layers, 4 heads, FFN 512, one cross-attention layer)
     node_dim: int = 5
@@ -80,7 +80,7 @@ class ModelConfig(_JsonConfig):
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig(_JsonConfig):
+class TrainConfig(JsonConfig):
     _kind = "train config"
     batch_size: int = 256
     steps: int = 150_000

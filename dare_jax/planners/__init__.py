@@ -23,7 +23,7 @@ def available() -> list[str]:
 
 def _load() -> None:
     # importing the modules registers their planners
-    from dare_jax.planners import classic, dare, expert, nbvp, tare  # noqa: F401  (they register themselves)
+    from dare_jax.planners import ariadne, classic, dare, expert, nbvp, tare  # noqa: F401  (they register themselves)
 
 
 def get_planner(name: str, cfg=None, **options) -> Planner:

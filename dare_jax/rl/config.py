@@ -24,11 +24,12 @@ import math
 
 from dare_jax.config import EnvConfig
 from dare_jax.errors import DareError
-from dare_jax.model.config import ModelConfig
+from dare_jax.model.config import ModelConfig, JsonConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class RLConfig:
+class RLConfig(JsonConfig):
+    _kind = "RL config"
     # networks (the DARE graph encoder: GraphEncoder's layers and sizes)
     d_model: int = 256
     enc_layers: int = 6
@@ -97,17 +98,6 @@ class RLConfig:
 
     def target_entropy(self, cfg: EnvConfig) -> float:
         return self.target_entropy_scale * math.log(self.n_actions(cfg))
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RLConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise DareError(f"unknown RL config fields {sorted(unknown)}")
-        return cls(**d)
 
 
 PRESETS: dict[str, RLConfig] = {

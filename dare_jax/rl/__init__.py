@@ -1,0 +1,1 @@
+"""ARiADNE baseline: discrete soft actor-critic on the DARE graph encoder."""

@@ -1,0 +1,174 @@
+"""ARiADNE's policy and Q networks on DARE's graph encoder (Flax linen).
+
+Observation: the DARE node features of the graph (SPEC "Graph": position relative to the
+robot / 192 m, utility / 39, guidepost, occupancy), kept in the replay as the compact graph
+``{valid, utility, guidepost, edges, robot}`` (``features`` rebuilds the node features
+exactly as ``graph.observation.observe``: the lattice makes positions a function of slot
+indices alone) and fed as one ``lattice_graph`` FlatGraph per environment.
+
+Networks (ARiADNE's PolicyNet / QNet):
+
+* ``Encoder``: DARE's ``GraphEncoder`` layer for layer (same submodules, same parameter
+  names: its parameters run in ``GraphEncoder`` unchanged, tested), returning the node
+  features ``h`` beside the robot feature ``r`` (the cross-attention "decoder" output);
+* the current-state feature ``s = Dense(concat(r, h[robot]))``;
+* policy: a single-head pointer over the robot node's K lattice neighbours,
+  ``logits_k = 10 tanh(q(s) . k(h[nbr_k]) / sqrt(d))``, masked to the actions (edges of the
+  robot's node; the self edge only when ``allow_stay`` or when there is no other edge),
+  log-softmax;
+* Q: ``Dense(1)(concat(s, h[nbr_k]))`` per neighbour k; ``TwinQ`` holds two, each with its
+  own encoder.
+
+All modules take one graph; batches ``vmap`` over them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dare_jax.config import EnvConfig
+from dare_jax.graph import lattice
+from dare_jax.graph.observation import POS_SCALE_M, UTILITY_SCALE
+from dare_jax.model.config import ModelConfig
+from dare_jax.model.encoder import FFN, EncoderLayer
+from dare_jax.model.graph_batch import FlatGraph, lattice_graph
+from dare_jax.model.layers import NEG, RobotAttention, band_bias
+
+POINTER_CLIP = 10.0  # ARiADNE's pointer: logits = 10 * tanh(u)
+
+
+# ---- observations ---------------------------------------------------------------------------
+
+def compact_obs(graph) -> dict:
+    """What the replay keeps of a graph (one environment; ``graph.graph.Graph``)."""
+    return {"valid": graph.valid, "utility": graph.utility.astype(jnp.int16), "guidepost": graph.guidepost,
+            "edges": graph.edges, "robot": graph.robot.astype(jnp.int32)}
+
+
+def features(obs: dict, cfg: EnvConfig) -> jax.Array:
+    """float32[N, 5] node features of a compact graph, equal to ``observe(graph).node_features``."""
+    jj, ii = np.meshgrid(np.arange(cfg.lattice_w), np.arange(cfg.lattice_h))
+    grid = jnp.asarray(np.stack([jj.reshape(-1), ii.reshape(-1)], -1) * cfg.node_cells, jnp.int32)
+    rel = (grid - grid[obs["robot"]]).astype(jnp.float32) * cfg.cell_size / POS_SCALE_M
+    occ = jnp.zeros(cfg.n_nodes, jnp.float32).at[obs["robot"]].set(-1.0)
+    feats = jnp.concatenate([rel, (obs["utility"].astype(jnp.int32) / UTILITY_SCALE)[:, None].astype(jnp.float32),
+                             obs["guidepost"][:, None].astype(jnp.float32), occ[:, None]], -1)
+    return jnp.where(obs["valid"][:, None], feats, 0.0)
+
+
+def action_mask(obs: dict, cfg: EnvConfig, allow_stay: bool) -> jax.Array:
+    """bool[K]: the robot's neighbours the policy may pick (edges; the self edge only when
+    ``allow_stay`` or when it is the only edge, so there is always one action)."""
+    edges = obs["edges"][obs["robot"]]
+    if allow_stay:
+        return edges
+    not_self = jnp.arange(cfg.n_neighbours) != lattice.self_slot(cfg)
+    moving = edges & not_self
+    return jnp.where(moving.any(), moving, edges)
+
+
+def net_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool):
+    """(FlatGraph, neighbour rows int32[K], action mask bool[K]) of one compact graph."""
+    g = lattice_graph(features(obs, cfg), obs["valid"], obs["edges"], obs["robot"], cfg)
+    nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])[obs["robot"]]  # lattice layout: row = slot
+    return g, nbr, action_mask(obs, cfg, allow_stay)
+
+
+# ---- modules ----------------------------------------------------------------------------------
+
+class Encoder(nn.Module):
+    """``model.encoder.GraphEncoder`` (band attention), also returning the node features."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, g: FlatGraph):
+        c = self.cfg
+        band = band_bias(g.band)
+        h = nn.Dense(c.d_model, name="embed")(g.feats)
+        for i in range(c.enc_layers):
+            h = EncoderLayer(c.d_model, c.enc_heads, c.enc_ffn, name=f"layer{i}")(h, g.nbr, g.edge, band)
+        norm = nn.LayerNorm(name="cross_norm1")
+        r = h[g.robot]
+        r = r + RobotAttention(c.d_model, c.enc_heads, name="cross_attn")(norm(r), norm(h), g.graph, g.valid)
+        r = r + FFN(c.d_model, c.enc_ffn, name="cross_ffn")(nn.LayerNorm(name="cross_norm2")(r))
+        return h, r
+
+
+def _state_and_neighbours(mc: ModelConfig, g: FlatGraph, nbr: jax.Array):
+    h, r = Encoder(mc, name="encoder")(g)
+    cur = h[g.robot]  # [1, d]
+    s = nn.Dense(mc.d_model, name="current_embedding")(jnp.concatenate([r, cur], -1))[0]  # [d]
+    return s, h[nbr]  # [d], [K, d]
+
+
+class PolicyNet(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, g: FlatGraph, nbr: jax.Array, mask: jax.Array) -> jax.Array:
+        """log-probabilities float32[K] over the robot's neighbours (masked ones ~ -1e9)."""
+        s, nb = _state_and_neighbours(self.cfg, g, nbr)
+        q = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_query")(s)
+        k = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_key")(nb)
+        u = POINTER_CLIP * jnp.tanh(k @ q / math.sqrt(self.cfg.d_model))
+        return jax.nn.log_softmax(jnp.where(mask, u, NEG))
+
+
+class QNet(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, g: FlatGraph, nbr: jax.Array) -> jax.Array:
+        """Q value float32[K] of hopping to each of the robot's neighbours."""
+        s, nb = _state_and_neighbours(self.cfg, g, nbr)
+        x = jnp.concatenate([jnp.broadcast_to(s, nb.shape), nb], -1)
+        return nn.Dense(1, name="q_values")(x)[:, 0]
+
+
+class TwinQ(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, g: FlatGraph, nbr: jax.Array):
+        return QNet(self.cfg, name="q1")(g, nbr), QNet(self.cfg, name="q2")(g, nbr)
+
+
+# ---- batched application ------------------------------------------------------------------------
+
+def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict):
+    """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...]."""
+    def one(o):
+        g, nbr, mask = net_inputs(o, cfg, allow_stay)
+        return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+
+    return jax.vmap(one)(obs)
+
+
+def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict):
+    """(Q1, Q2) [B, K] of a batch of compact graphs."""
+    def one(o):
+        g, nbr, _ = net_inputs(o, cfg, True)
+        return TwinQ(mc).apply({"params": params}, g, nbr)
+
+    return jax.vmap(one)(obs)
+
+
+def init_networks(mc: ModelConfig, cfg: EnvConfig, key: jax.Array, obs: dict) -> tuple[dict, dict]:
+    """(policy params, twin Q params) from one example compact graph (no batch axis)."""
+    g, nbr, mask = net_inputs(obs, cfg, True)
+    k_p, k_q = jax.random.split(key)
+    return (PolicyNet(mc).init(k_p, g, nbr, mask)["params"], TwinQ(mc).init(k_q, g, nbr)["params"])
+
+
+def dummy_obs(cfg: EnvConfig) -> dict:
+    """A one-node compact graph with the shapes of ``cfg`` (for initialisation and shapes)."""
+    n, k = cfg.n_nodes, cfg.n_neighbours
+    return {"valid": jnp.zeros(n, bool).at[0].set(True), "utility": jnp.zeros(n, jnp.int16),
+            "guidepost": jnp.zeros(n, bool), "edges": jnp.zeros((n, k), bool).at[0, lattice.self_slot(cfg)].set(True),
+            "robot": jnp.int32(0)}

@@ -1,0 +1,296 @@
+"""ARiADNE (discrete SAC): observation, reward, replay, SAC update, masking, planner, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dare_jax.env import env as E
+from dare_jax.errors import DareError
+from dare_jax.graph import lattice
+from dare_jax.graph.observation import observe
+from dare_jax.rl import replay as R
+from dare_jax.rl.collect import collect_step, step_reward
+from dare_jax.rl.config import rl_preset
+from dare_jax.rl.networks import Encoder, PolicyNet, compact_obs, features, init_networks, net_inputs, policy_logp
+from dare_jax.rl.sac import init_sac, make_update
+
+RC = rl_preset("test")
+CFG = RC.env_config()
+_reset = jax.jit(jax.vmap(lambda k, f, s: E.reset(k, f, s, CFG)))
+_step = jax.jit(lambda s, t: E.step(s, t, CFG))
+
+
+def _leaves(tree):
+    return [np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+            for x in jax.tree_util.tree_leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def pool():
+    from dare_jax.maps.sources import resolve_maps
+
+    _, free, start = resolve_maps(RC.maps, CFG)
+    return jnp.asarray(free), jnp.asarray(start, jnp.int32)
+
+
+@pytest.fixture(scope="module")
+def stepped(pool):
+    """Two environments after a reset and one hop each (along the first moving edge)."""
+    free, start = pool
+    st = _reset(jax.random.split(jax.random.key(0), 2), free[:2], start[:2])
+    nbr = lattice.neighbour_table(CFG)[0]
+    edges = np.asarray(st.graph.edges)[np.arange(2), np.asarray(st.node)]
+    edges[:, lattice.self_slot(CFG)] = False
+    targets = nbr[np.asarray(st.node), edges.argmax(1)]
+    new, ok = jax.vmap(_step)(st, jnp.asarray(targets))
+    assert bool(ok.all())
+    return new
+
+
+def _batch_of_transitions(pool, n_iter=3):
+    """A replay filled by the real collector, and a fixed batch from it."""
+    from dare_jax.rl.loop import init_state
+
+    free, start = pool
+    st = init_state(RC, CFG, 0, free, start)
+    col = jax.jit(lambda p, e, b, s, k: collect_step(RC, CFG, p, e, b, s, k, free, start))
+    envs, buf, stats = st.envs, st.replay, st.stats
+    for i in range(n_iter):
+        envs, buf, stats = col(st.sac.policy, envs, buf, stats, jax.random.key(i))
+    return st.sac, R.sample(buf, jax.random.key(9), RC.batch_size)
+
+
+# ---- observation and networks ------------------------------------------------------------------
+
+def test_compact_features_equal_observe_and_encoder_is_dares(stepped):
+    from dare_jax.model.encoder import GraphEncoder
+
+    one = jax.tree_util.tree_map(lambda x: x[1], stepped)
+    o = compact_obs(one.graph)
+    np.testing.assert_array_equal(np.asarray(features(o, CFG)), np.asarray(observe(one.graph, CFG).node_features))
+    # the RL encoder is DARE's GraphEncoder: same parameters, same robot feature
+    mc = RC.model_config()
+    g, _, _ = net_inputs(o, CFG, False)
+    params = Encoder(mc).init(jax.random.key(1), g)["params"]
+    h, r = Encoder(mc).apply({"params": params}, g)
+    want = GraphEncoder(mc).apply({"params": params}, g)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(want), atol=1e-6)
+    assert h.shape[0] == g.feats.shape[0]
+
+
+def test_policy_masks_non_edges(stepped):
+    mc = RC.model_config()
+    obs = jax.vmap(compact_obs)(stepped.graph)
+    pol, _ = init_networks(mc, CFG, jax.random.key(3), jax.tree_util.tree_map(lambda x: x[0], obs))
+    logp, mask = policy_logp(mc, CFG, False, pol, obs)
+    p = np.exp(np.asarray(logp))
+    edges = np.asarray(stepped.graph.edges)[np.arange(2), np.asarray(stepped.node)]
+    assert (edges.sum(1) >= 3).all()  # the test means something: a few edges besides the self edge
+    want = edges.copy()
+    want[:, lattice.self_slot(CFG)] = False
+    np.testing.assert_array_equal(np.asarray(mask), want)
+    assert (p[~want] == 0).all()  # non-edges (and staying) have probability exactly 0
+    assert (p[want] > 0).all()
+    np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-5)
+    # allow_stay puts the self edge back
+    _, mask2 = policy_logp(mc, CFG, True, pol, obs)
+    np.testing.assert_array_equal(np.asarray(mask2), edges)
+
+
+def test_ariadne_planner_never_has_a_hop_refused(pool, stepped):
+    from dare_jax.env.rollout import rollout
+    from dare_jax.planners.ariadne import make_ariadne
+
+    free, start = pool
+    mc = RC.model_config()
+    g, nbr, mask = net_inputs(compact_obs(jax.tree_util.tree_map(lambda x: x[0], stepped.graph)), CFG, False)
+    params = PolicyNet(mc).init(jax.random.key(5), g, nbr, mask)["params"]
+    pl = make_ariadne(mc, CFG).with_params(params)
+    st, tr = rollout(pl, jax.random.split(jax.random.key(0), 4), free, start, CFG, 16, True)
+    assert int(np.asarray(st.refused).sum()) == 0 and bool(np.asarray(tr.accepted).all())
+    moved = np.asarray(st.steps)
+    assert (moved > 0).all() and (np.asarray(st.distance) > 0).all()  # greedy, but it moves (staying is masked)
+    with pytest.raises(DareError, match="needs weights"):
+        from dare_jax.planners import get_planner
+
+        get_planner("ariadne", CFG)
+
+
+# ---- reward ----------------------------------------------------------------------------------
+
+def _voxels(fr, start, v):
+    cells, mask = np.asarray(fr.cells), np.asarray(fr.mask)
+    return {tuple(((c - start) // v).tolist()) for c in cells[mask]}
+
+
+def test_reward_by_hand_equals_the_collectors(pool):
+    from dare_jax.rl.loop import init_state
+
+    free, start = pool
+    st = init_state(RC, CFG, 1, free, start)
+    envs0 = st.envs
+    _, buf, _ = jax.jit(lambda p, e, b, s, k: collect_step(RC, CFG, p, e, b, s, k, free, start))(
+        st.sac.policy, envs0, st.replay, st.stats, jax.random.key(7))
+    b = RC.n_envs
+    assert int(buf.size) == b
+    actions = np.asarray(buf.data["action"][:b])
+    nbr = lattice.neighbour_table(CFG)[0]
+    off = lattice.neighbour_offsets(CFG)
+    observed_any = False
+    for i in range(b):
+        old = jax.tree_util.tree_map(lambda x: x[i], envs0)
+        k = int(actions[i])
+        new, ok = _step(old, jnp.int32(nbr[int(old.node), k]))  # the environment's own step
+        assert bool(ok)
+        hop = math.hypot(*(off[k] * CFG.node_resolution))
+        s0 = np.asarray(old.start)
+        gone = _voxels(old.graph.frontiers, s0, CFG.voxel_cells) - _voxels(new.graph.frontiers, s0, CFG.voxel_cells)
+        observed_any |= len(gone) > 0
+        bonus = RC.finish_bonus if (bool(new.done) and not bool(old.done)) else 0.0
+        want = -hop / RC.hop_scale_m + len(gone) / RC.frontier_scale + bonus
+        assert float(buf.data["reward"][i]) == pytest.approx(want, abs=1e-5)
+        assert bool(buf.data["done"][i]) == bool(new.done)
+        # the stored observations are the graphs before and after the hop
+        for key, x in compact_obs(old.graph).items():
+            np.testing.assert_array_equal(np.asarray(buf.data["obs"][key][i]), np.asarray(x))
+        for key, x in compact_obs(new.graph).items():
+            np.testing.assert_array_equal(np.asarray(buf.data["next_obs"][key][i]), np.asarray(x))
+        # the completion bonus
+        done_r = step_reward(old, new.replace(done=True), RC, CFG) - step_reward(old, new.replace(done=False), RC, CFG)
+        assert float(done_r) == pytest.approx(RC.finish_bonus)
+    assert observed_any  # some hop observed frontiers, so that term was checked
+
+
+# ---- replay ----------------------------------------------------------------------------------
+
+def test_replay_ring_order_and_sampling_filled_slots_under_jit():
+    buf = R.init({"x": jnp.int32(0), "y": jnp.zeros(2)}, 5)
+    add = jax.jit(R.add)
+
+    def batch(lo, n):
+        x = jnp.arange(lo, lo + n, dtype=jnp.int32)
+        return {"x": x, "y": jnp.stack([x, -x], 1).astype(jnp.float32)}
+
+    buf = add(buf, batch(1, 3))
+    assert int(buf.ptr) == 3 and int(buf.size) == 3
+    samp = jax.jit(lambda b, k: R.sample(b, k, 500))
+    xs = np.asarray(samp(buf, jax.random.key(0))["x"])
+    assert set(xs.tolist()) == {1, 2, 3}  # only the filled slots, all of them
+    buf = add(buf, batch(4, 3))  # wraps: 6 overwrites the oldest (slot 0)
+    np.testing.assert_array_equal(np.asarray(buf.data["x"]), [6, 2, 3, 4, 5])
+    np.testing.assert_array_equal(np.asarray(buf.data["y"][0]), [6, -6])
+    assert int(buf.ptr) == 1 and int(buf.size) == 5
+    buf = add(buf, batch(7, 5))
+    np.testing.assert_array_equal(np.asarray(buf.data["x"]), [11, 7, 8, 9, 10])
+    assert int(buf.ptr) == 1 and int(buf.size) == 5
+    xs = np.asarray(samp(buf, jax.random.key(1))["x"])
+    assert set(xs.tolist()) == {7, 8, 9, 10, 11}
+    with pytest.raises(DareError, match="does not fit"):
+        R.add(buf, batch(0, 6))
+
+
+# ---- SAC update -------------------------------------------------------------------------------
+
+def test_target_copy_exactly_every_target_every_updates(pool):
+    sac, batch = _batch_of_transitions(pool)
+    rc = dataclasses.replace(RC, target_every=3)
+    upd = make_update(rc, CFG)
+    prev_target = _leaves(sac.q_target)
+    for n in range(1, 8):
+        sac, _ = upd(sac, batch)
+        assert int(sac.updates) == n
+        tgt, q = _leaves(sac.q_target), _leaves(sac.q)
+        if n % 3 == 0:
+            assert all(np.array_equal(a, b) for a, b in zip(tgt, q)), n
+        else:
+            assert all(np.array_equal(a, b) for a, b in zip(tgt, prev_target)), n
+            assert not all(np.array_equal(a, b) for a, b in zip(tgt, q)), n
+        prev_target = tgt
+
+
+def test_alpha_moves_toward_the_target_entropy(pool):
+    sac, batch = _batch_of_transitions(pool)
+    la0 = float(sac.log_alpha)
+    # target entropy 0: below the policy's entropy -> alpha falls
+    lo, m = make_update(dataclasses.replace(RC, target_entropy_scale=0.0), CFG)(sac, batch)
+    assert float(m["entropy"]) > 0 and float(lo.log_alpha) < la0
+    # target above the largest possible entropy log(24) -> alpha rises
+    hi, _ = make_update(dataclasses.replace(RC, target_entropy_scale=2.0), CFG)(sac, batch)
+    assert float(hi.log_alpha) > la0
+    assert RC.target_entropy(CFG) == pytest.approx(0.05 * math.log(24))
+
+
+def test_q_loss_decreases_on_a_fixed_batch(pool):
+    sac, batch = _batch_of_transitions(pool)
+    upd = make_update(dataclasses.replace(RC, target_every=10_000), CFG)
+    losses = []
+    for _ in range(8):
+        sac, m = upd(sac, batch)
+        losses.append(float(m["q_loss"]))
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_init_sac_targets_are_copies():
+    from dare_jax.rl.networks import dummy_obs
+
+    sac = init_sac(RC, CFG, jax.random.key(0), dummy_obs(CFG))
+    assert all(np.array_equal(a, b) for a, b in zip(_leaves(sac.q_target), _leaves(sac.q)))
+    assert float(sac.log_alpha) == pytest.approx(-2.0)
+    # the two critics have their own encoders
+    assert not np.array_equal(np.asarray(sac.q["q1"]["encoder"]["embed"]["kernel"]),
+                              np.asarray(sac.q["q2"]["encoder"]["embed"]["kernel"]))
+
+
+# ---- the training loop -----------------------------------------------------------------------
+
+def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
+    from dare_jax import cli
+    from dare_jax.rl.loop import abstract_state, manager, train_rl
+    from dare_jax.train import checkpoints as ckpt
+
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    train_rl("test", full, 6, seed=3, progress=False)
+    train_rl("test", cut, 6, seed=3, stop_at=3, progress=False)
+    with pytest.raises(DareError, match="--resume"):
+        train_rl("test", cut, 6, seed=3, progress=False)
+    with pytest.raises(DareError, match="another seed"):
+        train_rl("test", cut, 6, seed=4, resume=True, progress=False)
+    with pytest.raises(DareError, match="unknown RL config"):
+        train_rl("nope", tmp_path / "x", 2, progress=False)
+    with pytest.raises(DareError, match="bogus"):
+        train_rl("test", tmp_path / "x", 2, overrides={"bogus": 1}, progress=False)
+    res = train_rl("test", cut, 6, seed=3, resume=True, progress=False)
+    assert res["step"] == 6 and res["updates"] == 6
+    a = ckpt.restore(manager(full), abstract_state(RC, CFG))
+    b = ckpt.restore(manager(cut), abstract_state(RC, CFG))
+    assert int(a.step) == int(b.step) == 6
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert int(a.replay.size) == min(6 * RC.n_envs * RC.collect_steps, RC.replay_size)
+    assert int(a.sac.updates) == 6  # warm-up (4 transitions) is over after the first collection
+    cfgj = json.loads((full / "config.json").read_text())
+    assert cfgj["kind"] == "ariadne" and cfgj["rl"] == RC.to_dict() and cfgj["seed"] == 3
+    recs = [json.loads(line) for line in (full / "metrics.jsonl").read_text().splitlines()]
+    assert recs and all(r["env_steps_per_s"] > 0 for r in recs)
+    assert recs[-1]["env_steps"] == 6 * RC.n_envs * RC.collect_steps
+    # the resumed session went on from iteration 3 (it did not start again from scratch)
+    steps = [json.loads(line)["step"] for line in (cut / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 3, 4, 6], steps
+    # the command line, and the planner loading the run's weights
+    assert cli.main(["train-rl", "--out", str(tmp_path / "cli"), "--config", "test", "--steps", "2",
+                     "--seed", "3"]) == 0
+    assert (tmp_path / "cli" / "metrics.jsonl").is_file()
+    from dare_jax.planners import get_planner
+
+    pl = get_planner("ariadne", CFG, weights=str(full))
+    assert pl.uses_params and pl.params is not None
+    np.testing.assert_array_equal(np.asarray(pl.params["pointer_key"]["kernel"]),
+                                  np.asarray(a.sac.policy["pointer_key"]["kernel"]))
