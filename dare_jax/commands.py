@@ -301,8 +301,20 @@ def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, m
     print(json.dumps(res))
 
 
+def bench_rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, maps: str | None = None,
+             seed: int = 0, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """ARiADNE training throughput: env steps/s of a collect + SAC-update iteration, and of collection alone."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.rl.bench import bench_rl as run
+
+    print(json.dumps(run(config, n_envs, iters, maps, seed), indent=None if json_out else 2))
+
+
 COMMANDS["train"] = train
 COMMANDS["train-rl"] = train_rl
+BENCH["rl"] = bench_rl
 BENCH["onboard"] = bench_onboard
 COMMANDS["sweep"] = sweep
 COMMANDS["export"] = export
