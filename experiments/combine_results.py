@@ -1,8 +1,9 @@
 """Join evaluation runs on the same maps into one results.json / table.md / chart.
 
-    .venv/bin/python experiments/combine_results.py OUT RUN_A/results.json RUN_B/results.json ...
+    .venv/bin/python experiments/combine_results.py [--versus PLANNER] OUT RUN_A/results.json RUN_B/results.json ...
 
 Planners of later files replace those of earlier ones; runs must share maps and seed.
+``--versus`` names the planner every other is compared with (default: TARE Local).
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ from dare_jax.evaluation import report  # noqa: E402
 
 
 def main(argv: list[str]) -> None:
+    versus = None
+    if "--versus" in argv:
+        i = argv.index("--versus")
+        versus = argv[i + 1]
+        argv = argv[:i] + argv[i + 2:]
     if len(argv) < 3:
         raise SystemExit(__doc__)
     out, files = Path(argv[1]), [Path(a) for a in argv[2:]]
@@ -29,7 +35,7 @@ def main(argv: list[str]) -> None:
         base["planners"].update(r["planners"])
     base["config"]["combined_from"] = [str(f) for f in files]
     out.mkdir(parents=True, exist_ok=True)
-    report.finish(base, out)
+    report.finish(base, out, versus)
     print((out / "table.md").read_text())
 
 
