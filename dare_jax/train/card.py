@@ -70,7 +70,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
     lines = [
         f"# DARE weights: `{weights.name}`", "",
         f"Exported from `{run}` at step {meta['step']} ({'EMA' if meta['ema'] else 'raw'} weights, "
-        f"{meta['which']} checkpoint by validation loss).", "",
+        f"{'best checkpoint by validation loss' if meta['which'] == 'best' else 'latest checkpoint'}).", "",
         "| | |", "|---|---|",
         f"| config | `{cfg['preset']}` preset: d {mc['d_model']} encoder x {mc['enc_layers']} layers, "
         f"d {mc['noise_d']} noise model x {mc['noise_layers']} layers, K = {mc['diffusion_steps']} |",
