@@ -21,12 +21,11 @@ import numpy as np
 
 from dare_jax.commands import parse_overrides
 from dare_jax.data.corpus import CorpusReader
-from dare_jax.model.diffusion import as_epsilon, sample
-from dare_jax.model.graph_batch import FlatGraph, pack
-from dare_jax.model.policy import DarePolicy, decode_hops
-from dare_jax.model.schedule import cosine_schedule
+from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.train.checkpoints import load_run_params
+from dare_jax.train.data import pack_batch
 from dare_jax.train.loop import RunSpec, corpus_config, train
+from dare_jax.train.step import token_accuracy
 
 
 def hop_accuracy(run: Path, data: list[Path], n: int = 384, seed: int = 0) -> np.ndarray:
@@ -34,19 +33,9 @@ def hop_accuracy(run: Path, data: list[Path], n: int = 384, seed: int = 0) -> np
     mc, params, _ = load_run_params(run, cfg, which="latest")
     reader = CorpusReader(data, cfg, "val", 0.05, pad_end=True)
     b = reader.samples(np.random.default_rng(seed).choice(len(reader), n, replace=False))
-    g = FlatGraph(**jax.tree_util.tree_map(jnp.asarray, pack(b["node_features"], b["node_mask"], b["edge_mask"],
-                                                             b["robot"], cfg)))
-    model = DarePolicy(mc)
-    cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(n, mc.obs_horizon, -1)
-    ac = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
-
-    def eps_fn(x, t):
-        out = model.apply({"params": params}, x, jnp.full((n,), t, jnp.int32), cond, method=DarePolicy.predict_noise)
-        return as_epsilon(out, x, t, ac, mc.prediction)
-
-    x = sample(eps_fn, jax.random.key(seed), (n, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, "ddim",
-               mc.ddim_steps)
-    return (np.asarray(decode_hops(x, cfg.neighbour_radius)) == b["action_k"]).mean(0)
+    packs, actions = pack_batch(b, cfg, 1, 32)
+    g = FlatGraph(**jax.tree_util.tree_map(jnp.asarray, packs))
+    return np.asarray(token_accuracy(mc, params, g, jnp.asarray(actions), jax.random.key(seed)))
 
 
 def main(args: list[str]) -> None:

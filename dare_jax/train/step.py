@@ -121,11 +121,9 @@ def make_eval_loss(mc: ModelConfig):
     return jax.jit(jax.vmap(fn, in_axes=(0, None, None, None)))
 
 
-def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
-    """Open-loop agreement with the expert: the fraction of samples whose DDIM-sampled hop
-    for the current step (token To - 1) is the expert's. Validation loss says little about
-    this (the epsilon loss is dominated by the noise levels where the condition hardly
-    matters), so training logs both."""
+def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
+    """Per predicted token float[Tp]: the fraction of samples (D packs [D, ...], actions
+    [D, b, Tp, A]) whose DDIM-sampled hop is the expert's."""
     model = DarePolicy(mc)
     ac = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
     radius = (mc.action_dim // 2 - 1) // 2
@@ -139,10 +137,17 @@ def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
             return as_epsilon(out, x, t, ac, mc.prediction)
 
         x = ddim_sample(eps_fn, k, a.shape, mc.diffusion_steps, mc.ddim_steps)
-        t = mc.obs_horizon - 1
-        return jnp.mean(decode_hops(x, radius)[:, t] == decode_hops(a, radius)[:, t])
+        return jnp.mean(decode_hops(x, radius) == decode_hops(a, radius), axis=0)
 
-    return jax.vmap(one)(packs, actions, jax.random.split(key, d)).mean()
+    return jax.vmap(one)(packs, actions, jax.random.split(key, d)).mean(0)
+
+
+def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
+    """Open-loop agreement with the expert: the fraction of samples whose DDIM-sampled hop
+    for the current step (token To - 1) is the expert's. Validation loss says little about
+    this (the epsilon loss is dominated by the noise levels where the condition hardly
+    matters), so training logs both."""
+    return token_accuracy(mc, params, packs, actions, key)[mc.obs_horizon - 1]
 
 
 @functools.lru_cache(maxsize=None)
