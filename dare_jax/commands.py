@@ -72,11 +72,15 @@ BENCH: dict = {}
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
           shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = 256,
           random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None,
-          skip_maps: int = 0) -> None:
+          skip_maps: int = 0, first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64) -> None:
     """Generate (or resume) a demonstration corpus with the ground-truth planner.
 
     ``--workers W`` runs W single-threaded processes on the shards i/W of the episode range
     (each a resumable corpus under OUT.parts/), then merges them into OUT.
+    ``--takeover WEIGHTS`` (DARE ``.npz`` or RUN) gathers DAgger-style data: DARE drives
+    each episode for a random 1..``--takeover-max`` steps, the ground-truth planner
+    finishes it, and only its steps are stored. ``--first-episode N`` offsets the episode
+    indices, so the corpus can train beside another one (indices must be disjoint).
     """
     if episodes <= 0:
         raise DareError(f"--episodes must be positive, got {episodes}")
@@ -93,6 +97,10 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
             args += ["--limit-maps", str(limit_maps)]
         if skip_maps:
             args += ["--skip-maps", str(skip_maps)]
+        if first_episode:
+            args += ["--first-episode", str(first_episode)]
+        if takeover:
+            args += ["--takeover", str(takeover), "--takeover-max", str(takeover_max)]
         print(json.dumps(run_workers(args, Path(out), workers)))
         return
     from dare_jax.cli import _setup_jax
@@ -103,7 +111,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
 
     res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps), shard=shard, batch=batch,
                    random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps,
-                   skip_maps=skip_maps)
+                   skip_maps=skip_maps, first_episode=first_episode, takeover=takeover, takeover_max=takeover_max)
     print(json.dumps(res))
 
 
@@ -157,8 +165,12 @@ def parse_overrides(items) -> dict:
 
 def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = None, seed: int = 0,
           resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
-          rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
+          rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = (),
+          init: str | None = None) -> None:
     """Train the DARE policy on a corpus (``--config paper|cpu|test``); resumable with ``--resume``.
+
+    ``--init WEIGHTS`` (an exported .npz or a RUN folder) starts from a trained model of the
+    same config: fine-tuning, e.g. on the corpus together with a ``demos --takeover`` one.
 
     ``--set FIELD=VALUE ...`` overrides model or training config fields of the preset (for
     example ``--set prediction=sample augment=true dropout=0``); the run folder records them.
@@ -184,7 +196,7 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
     if rollout_every is not None:
         overrides["rollout_every"] = rollout_every
     res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
-              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps)
+              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps, init=init)
     print(json.dumps(res[0]))
 
 

@@ -91,3 +91,40 @@ def test_demos_skip_maps(tmp_path):
     r = generate("generated:3:0", 1, 0, tmp_path / "y", TINY, skip_maps=2, batch=1)
     m = json.loads((tmp_path / "y" / "manifest.json").read_text())
     assert [e["map"] for e in m["episodes"] + m["failed"]] == ["gen0_2"] and r["episodes_run"] == 1
+
+
+def test_demos_takeover_keeps_only_the_expert_steps(tmp_path):
+    """``demos --takeover``: DARE (here untrained) drives 1..3 steps, the ground truth
+    finishes; stored episodes start at the takeover, indices offset by --first-episode."""
+    from dare_jax.model.config import preset
+    from dare_jax.model.export import export_params
+    from dare_jax.planners.takeover import switch_steps
+    from dare_jax.train.loop import new_states
+
+    mc, tc = preset("test")
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
+    w = export_params(params, mc, TINY, tmp_path / "w.npz")
+    out = tmp_path / "dagger"
+    r = generate("generated:3:0", 4, 5, out, TINY, batch=4, first_episode=1000, takeover=str(w), takeover_max=3)
+    assert r["kept"] + r["failed"] == 4
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["meta"]["takeover"] == str(w) and m["meta"]["takeover_max"] == 3
+    assert sorted(e["index"] for e in m["episodes"] + m["failed"]) == [1000, 1001, 1002, 1003]
+    # the stored part is the expert's: its first node is where DARE left the robot, which
+    # is where the same takeover rollout is at the switch step
+    from dare_jax.data.demos import episode_setup
+    from dare_jax.planners.dare import load_dare
+    from dare_jax.planners.takeover import make_takeover
+
+    names_free, starts = tiny_maps(3)
+    keys, f, s, _ = episode_setup(5, np.arange(1000, 1004), names_free, starts, True)
+    pl = make_takeover(load_dare(str(w), TINY), get_planner("optimal", TINY), 3)
+    st, tr = rollout(pl, keys, f, s, TINY, TINY.max_steps, True)
+    sw = np.asarray(switch_steps(keys, 3))
+    node = np.asarray(tr.node)
+    reader = CorpusReader([out], TINY, split="all")
+    for e in reader.episodes:
+        j = e["index"] - 1000
+        ep = reader.read_episode(e["index"])
+        assert int(ep["steps"]) == int(st.steps[j]) - sw[j]
+        assert ep["robot"][0] == node[sw[j] - 1, j]

@@ -64,3 +64,28 @@ def test_nearest_goes_to_nearest_utility_node():
     d = np.where((g.utility > 0) & (g.dist < 1e8), g.dist, np.inf)
     assert g.dist[target] == pytest.approx(d.min())
     assert g.edges[g.robot][list(lattice.neighbour_table(TINY)[0][g.robot]).index(int(hop))]
+
+
+def test_takeover_switches_planner_at_the_drawn_step():
+    """DAgger takeover: the first planner's hops up to the switch step, the second's after;
+    ``switch_steps`` recomputes each episode's switch from the rollout keys."""
+    from dare_jax.planners.takeover import make_takeover, switch_steps
+
+    free, start = tiny_maps(4)
+    keys = episode_keys(3, 4)
+    f, s = jnp.asarray(free), jnp.asarray(start)
+    nearest, utility = get_planner("nearest", TINY), get_planner("utility", TINY)
+    both = make_takeover(nearest, utility, 6)
+    st, tr = rollout(both, keys, f, s, TINY, TINY.max_steps, True)
+    _, tr_n = rollout(nearest, keys, f, s, TINY, TINY.max_steps, True)
+    assert bool(st.done.all()) and bool(tr.accepted.all())
+    sw = np.asarray(switch_steps(keys, 6))
+    assert ((sw >= 1) & (sw <= 6)).all() and len(set(sw.tolist())) > 1
+    node, node_n = np.asarray(tr.node), np.asarray(tr_n.node)
+    for j in range(4):
+        assert (node[:sw[j], j] == node_n[:sw[j], j]).all()
+    # and after the switch the second planner drives: the paths part somewhere
+    diverged = [j for j in range(4) if not (node[:, j] == node_n[:, j]).all()]
+    assert diverged, "utility never chose differently from nearest after the switch"
+    with pytest.raises(Exception, match="takeover step cap"):
+        make_takeover(nearest, utility, 0)

@@ -261,3 +261,33 @@ def test_dare_executes_the_current_steps_hop_not_the_last_one():
     edges[north] = False  # not an edge: the best match of (north, east, east) among the rest
     k, _, ok = choose_hop(x, jnp.asarray(edges), TINY, obs_horizon=2)
     assert not bool(ok) and int(k) == east
+
+
+def test_init_starts_from_trained_weights(tiny_corpus, tmp_path):
+    """``train --init``: weights and EMA start from another run's (or an .npz's), the
+    optimiser and step from zero; a model of another config is refused."""
+    from dare_jax.model.config import preset
+    from dare_jax.model.export import export_params
+    from dare_jax.train.loop import init_from, new_states
+    from tests.helpers import TINY
+
+    base = tmp_path / "base"
+    train("test", [tiny_corpus], [RunSpec(base, 0, 1e-3)], steps=4, overrides=FAST, progress=False)
+    mc, tc = preset("test")
+    from dare_jax.train.checkpoints import load_run_params
+
+    _, trained, _ = load_run_params(base, TINY)
+    st = init_from(new_states(mc, tc, TINY, [1], [1e-3]), str(base), mc, TINY)
+    for a, b, c in zip(_leaves(trained), _leaves(st.params), _leaves(st.ema)):
+        np.testing.assert_array_equal(a, b[0])
+        np.testing.assert_array_equal(a, c[0])
+    assert int(st.step[0]) == 0
+    npz = export_params(trained, mc, TINY, tmp_path / "w.npz")
+    res = train("test", [tiny_corpus], [RunSpec(tmp_path / "ft", 1, 1e-3)], steps=2, overrides=FAST,
+                progress=False, init=str(npz))
+    assert json.loads((tmp_path / "ft" / "config.json").read_text())["init"] == str(npz) and res
+    import dataclasses
+
+    other = export_params(trained, dataclasses.replace(mc, dropout=0.5), TINY, tmp_path / "o.npz")
+    with pytest.raises(DareError, match="model config differs"):
+        init_from(new_states(mc, tc, TINY, [1], [1e-3]), str(other), mc, TINY)

@@ -48,22 +48,43 @@ def episode_setup(seed: int, indices: np.ndarray, free: np.ndarray, start: np.nd
 
 def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, shard: str | None = None,
              batch: int = 16, random_start: bool = True, shard_episodes: int = 64,
-             planner: str = "optimal", limit_maps: int | None = None, skip_maps: int = 0) -> dict:
+             planner: str = "optimal", limit_maps: int | None = None, skip_maps: int = 0,
+             first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64) -> dict:
     """``skip_maps``: leave out the first maps in string order (the first 100 DARE train
-    maps are the evaluation stand-in); ``limit_maps`` caps how many are used after that."""
+    maps are the evaluation stand-in); ``limit_maps`` caps how many are used after that.
+
+    ``first_episode`` offsets the global episode indices (a second corpus to train beside
+    the first needs disjoint indices). ``takeover`` (DARE weights: ``.npz`` or RUN) makes a
+    DAgger-style corpus: DARE drives each episode for a random 1..``takeover_max`` steps,
+    the ground-truth planner finishes it, and only the ground-truth steps are stored
+    (``planners.takeover``); an episode DARE finishes before the takeover is counted as
+    failed with reason "finished before takeover".
+    """
     names, free, start = resolve_maps(maps, cfg, None if limit_maps is None else skip_maps + limit_maps)
     if skip_maps:
         if skip_maps >= len(names):
             raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
         names, free, start = names[skip_maps:], free[skip_maps:], start[skip_maps:]
-    rng = episode_range(episodes, shard)
+    if first_episode < 0:
+        raise DareError(f"--first-episode must be >= 0, got {first_episode}")
+    part = episode_range(episodes, shard)
+    rng = range(first_episode + part.start, first_episode + part.stop)
     meta = {"producer": "dare_jax.data.demos", "planner": planner, "maps": maps, "n_maps": len(names),
             "skip_maps": skip_maps,
             "episodes": episodes, "seed": seed, "shard": shard, "random_start": random_start,
             "max_steps": cfg.max_steps}
+    if first_episode:
+        meta["first_episode"] = first_episode
+    if takeover:
+        meta.update(takeover=str(takeover), takeover_max=int(takeover_max))
     writer = CorpusWriter(out, cfg, meta, shard_episodes, resume=True)
     todo = np.array([e for e in rng if e not in writer.done_episodes], np.int64)
     pl = get_planner(planner, cfg)
+    if takeover:
+        from dare_jax.planners.dare import load_dare
+        from dare_jax.planners.takeover import make_takeover
+
+        pl = make_takeover(load_dare(takeover, cfg), pl, takeover_max)
     t0 = time.perf_counter()
     kept = failed = steps_total = 0
     with writer, tqdm(total=len(rng), initial=len(rng) - len(todo), desc="episodes", unit="ep",
@@ -77,22 +98,30 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
             dist, nsteps, done = np.asarray(st.distance), np.asarray(st.steps), np.asarray(st.done)
             overflow = np.asarray(st.overflow)
             s_np = np.asarray(s)
+            if takeover:
+                from dare_jax.planners.takeover import switch_steps
+
+                first = np.asarray(switch_steps(keys, takeover_max))
+            else:
+                first = np.zeros(len(pad), np.int64)
             for j, e in enumerate(idx):
                 name = names[m[j]]
                 t = int(nsteps[j])
                 if overflow[j]:
                     raise DareError(f"episode {e} on {name}: more frontier points than max_frontiers="
                                     f"{cfg.max_frontiers}; raise it")
-                if not done[j] or t == 0:
+                t0_ = int(first[j])
+                if not done[j] or t <= t0_:
                     writer.add_failed(int(e), name, t, float(dist[j]), seed=seed,
-                                      reason="step cap" if not done[j] else "no steps")
+                                      reason="step cap" if not done[j] else
+                                      "finished before takeover" if takeover else "no steps")
                     failed += 1
                     continue
-                writer.add({"index": int(e), "map": name, "seed": seed, "start": s_np[j], "steps": t,
+                writer.add({"index": int(e), "map": name, "seed": seed, "start": s_np[j], "steps": t - t0_,
                             "distance_m": float(dist[j]), "success": True,
-                            **{k: v[:t, j] for k, v in g.items()}})
+                            **{k: v[t0_:t, j] for k, v in g.items()}})
                 kept += 1
-                steps_total += t
+                steps_total += t - t0_
             bar.update(len(idx))
             el = time.perf_counter() - t0
             bar.set_postfix(ok=kept, failed=failed, eph=f"{3600 * (kept + failed) / max(el, 1e-9):.0f}/h")

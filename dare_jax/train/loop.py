@@ -88,6 +88,26 @@ def new_states(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig, seeds: list[int
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
+def init_from(states: TrainState, weights: str, mc: ModelConfig, cfg: EnvConfig) -> TrainState:
+    """``states`` with params and EMA replaced by the weights of ``weights`` (every run)."""
+    from dare_jax.model.export import load_weights
+
+    mc_w, params, _ = load_weights(weights, cfg)
+    if mc_w.to_dict() != mc.to_dict():
+        diff = ", ".join(f"{k}: {v} -> {mc.to_dict().get(k)}" for k, v in mc_w.to_dict().items()
+                         if mc.to_dict().get(k) != v)
+        raise DareError(f"--init {weights}: its model config differs from this run's ({diff})")
+    if mc.coord_scale != 1.0 and not Path(weights).is_dir():
+        raise DareError(f"--init {weights}: an exported file has coord_scale folded into its weights; "
+                        f"initialise from the RUN folder instead")
+    have = jax.tree_util.tree_structure(run_index(states, 0).params)
+    if jax.tree_util.tree_structure(params) != have:
+        raise DareError(f"--init {weights}: its parameter tree does not match this model's")
+    stacked = jax.tree_util.tree_map(lambda x, ref: jnp.broadcast_to(jnp.asarray(x, ref.dtype), ref.shape),
+                                     params, states.params)
+    return states.replace(params=stacked, ema=jax.tree_util.tree_map(jnp.array, stacked))
+
+
 def run_index(states, r: int):
     return jax.tree_util.tree_map(lambda x: x[r], states)
 
@@ -101,7 +121,7 @@ def _check_config(run: Path, want: dict) -> None:
                 have[key] = cls(**have[key]).to_dict() if cls is EnvConfig else cls.from_dict(have[key]).to_dict()
             except (TypeError, DareError, ValueError):
                 pass
-    for key in ("model", "train", "env", "seed", "lr"):
+    for key in ("model", "train", "env", "seed", "lr", "init"):
         if have.get(key) != want.get(key):
             diff = ""
             if isinstance(have.get(key), dict) and isinstance(want.get(key), dict):
@@ -241,8 +261,12 @@ class RunSpec:
 
 def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None = None, resume: bool = False,
           stop_at: int | None = None, overrides: dict | None = None, rollout_maps: str | None = None,
-          progress: bool = True) -> list[dict]:
-    """Train R runs that share shapes (one ``train`` is R = 1) on one corpus; returns summaries."""
+          progress: bool = True, init: str | None = None) -> list[dict]:
+    """Train R runs that share shapes (one ``train`` is R = 1) on one corpus; returns summaries.
+
+    ``init`` (an exported ``.npz`` or a RUN folder, its best checkpoint) starts the weights
+    and their EMA from a trained model of the same config (fine-tuning, e.g. on DAgger
+    data); the optimiser, schedule and step count start afresh."""
     mc, tc = preset(config)
     if overrides:
         mfields = {f.name for f in dataclasses.fields(ModelConfig)}
@@ -274,6 +298,8 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
         r.out.mkdir(parents=True, exist_ok=True)
         want = {"preset": config, "model": mc.to_dict(), "train": tc.to_dict(), "env": cfg.to_dict(),
                 "data": [str(p) for p in data], "seed": r.seed, "lr": r.lr}
+        if init:
+            want["init"] = str(init)
         if (r.out / CONFIG_FILE).is_file():
             _check_config(r.out, want)
             if not resume:
@@ -286,6 +312,8 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
 
     mgrs = [ckpt.manager(r.out, tc.keep_best) for r in runs]
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
+    if init:
+        states = init_from(states, init, mc, cfg)
     start = 0
     if resume:
         latest = [m.latest_step() for m in mgrs]
