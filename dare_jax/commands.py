@@ -15,12 +15,13 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              limit: int | None = None, max_steps: int = 128, seed: int = 0, batch: int = 64,
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
              max_frontiers: int | None = None, sensor_footprint: int = 3, weights: str | None = None,
-             sampler: str = "ddim", ddim_steps: int | None = None) -> None:
+             sampler: str = "ddim", ddim_steps: int | None = None, votes: int = 1) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
     ``--weights`` (an exported .npz or a training RUN folder) is what planner ``dare`` runs,
-    with ``--sampler ddim|ddpm`` and ``--ddim-steps``; planner ``ariadne`` takes a
+    with ``--sampler ddim|ddpm``, ``--ddim-steps`` and ``--votes V`` (execute the hop most
+    of V sampled plans choose; not in the paper); planner ``ariadne`` takes a
     ``train-rl`` RUN folder there.
     """
     from dare_jax.cli import _setup_jax
@@ -37,7 +38,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     cfg = EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint)
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
-    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps}, "ariadne": {"weights": weights}}
+    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps, "votes": votes}, "ariadne": {"weights": weights}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
         planner_options=opts)
     print((out / "table.md").read_text())

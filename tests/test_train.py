@@ -187,6 +187,21 @@ def test_dare_planner_explores_in_batched_rollouts():
     # same keys, same episode; other keys, another one
     st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
     np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
+    # --votes: the executed hop is the majority of several samples, still along an edge
+    st3, tr3 = rollout(make_dare(mc, TINY, votes=3).with_params(params), keys, jnp.asarray(free),
+                       jnp.asarray(start), TINY, 12, True)
+    assert np.asarray(tr3.accepted).all() and int(np.asarray(st3.refused).sum()) == 0
+
+
+def test_majority_vote_takes_the_most_common_hop_earliest_on_ties():
+    import jax.numpy as jnp
+
+    from dare_jax.planners.dare import majority
+
+    assert int(majority(jnp.array([1, 5, 5]), 25)) == 1
+    assert int(majority(jnp.array([3, 5, 5, 3, 7]), 25)) == 0
+    assert int(majority(jnp.array([9]), 25)) == 0
+    assert int(majority(jnp.array([2, 4, 6, 6]), 25)) == 2
 
 
 def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path):

@@ -9,6 +9,10 @@ not an edge of the robot's node, the neighbour whose direction best matches the 
 predicted hops (weighted mean absolute angle, weights 3, 2, 1; "stay" hops carry no
 direction and are left out) is taken instead. The predicted path from the current step on
 (up to 7 hops, clipped to the lattice) is the drawn plan.
+
+``votes`` > 1 (not in the paper; a test-time lever) samples that many hop sequences from
+independent noise in one batched DDIM call and executes the hop most of them choose
+(ties go to the earliest sample); the plan drawn is that of the first sample choosing it.
 """
 
 from __future__ import annotations
@@ -63,6 +67,12 @@ def choose_hop(x: jax.Array, robot_edge: jax.Array, cfg: EnvConfig, obs_horizon:
     return k, hops.at[0].set(k), ok
 
 
+def majority(ks: jax.Array, n: int) -> jax.Array:
+    """Index of the earliest of the samples whose choice ``ks`` (int[V] in 0..n-1) is most common."""
+    counts = jnp.zeros(n, jnp.int32).at[ks].add(1)[ks]
+    return jnp.argmax(counts == counts.max())
+
+
 def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int = PLAN_LEN) -> jax.Array:
     """Lattice slots along the predicted hops (stopping at the lattice edge), -1 padded."""
     off = jnp.asarray(lattice.neighbour_offsets(cfg))
@@ -77,8 +87,13 @@ def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int 
 
 
 @functools.lru_cache(maxsize=None)
-def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None) -> Planner:
+def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
+              votes: int = 1) -> Planner:
     """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
+    if votes < 1:
+        from dare_jax.errors import DareError
+
+        raise DareError(f"votes must be >= 1, got {votes}")
     if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         from dare_jax.errors import DareError
 
@@ -99,37 +114,45 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
     def act(ps: DareState, state, params):
         feat, o = encode(params, state)
         prev = jnp.where(ps.first, feat, ps.prev)
-        cond = jnp.stack([prev, feat])[None]  # [1, To=2, d]
+        cond = jnp.broadcast_to(jnp.stack([prev, feat])[None], (votes, 2, prev.shape[-1]))  # [V, To=2, d]
         key, k_s = jax.random.split(ps.key)
 
         def eps_fn(x, t):
-            out = model.apply({"params": params}, x, jnp.full((1,), t, jnp.int32), cond,
+            out = model.apply({"params": params}, x, jnp.full((votes,), t, jnp.int32), cond,
                               method=DarePolicy.predict_noise)
             return as_epsilon(out, x, t, alphas, mc.prediction)
 
-        x = sample(eps_fn, k_s, (1, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)[0]
-        k, hops, ok = choose_hop(x, o.robot_edge, cfg, mc.obs_horizon)
+        xs = sample(eps_fn, k_s, (votes, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)
+        if votes == 1:
+            k, hops, ok = choose_hop(xs[0], o.robot_edge, cfg, mc.obs_horizon)
+        else:
+            ks, hops_v, oks = jax.vmap(lambda x: choose_hop(x, o.robot_edge, cfg, mc.obs_horizon))(xs)
+            i = majority(ks, cfg.n_neighbours)
+            k, hops, ok = ks[i], hops_v[i], oks[i]
         target = o.robot_nbr[k]
         plan = plan_slots(o.robot, hops, cfg)
         return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32)), plan
 
+    vote = f", majority of {votes} samples" if votes > 1 else ""
     return Planner("dare", init, act, uses_params=True,
-                   description=f"DARE diffusion policy ({sampler}, {steps if sampler == 'ddim' else mc.diffusion_steps} steps)")
+                   description=f"DARE diffusion policy ({sampler}, "
+                               f"{steps if sampler == 'ddim' else mc.diffusion_steps} steps{vote})")
 
 
-def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None) -> Planner:
+def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
+              votes: int = 1) -> Planner:
     """A DARE planner with weights from an exported ``.npz`` or a training RUN folder."""
     from dare_jax.model.export import load_weights
 
     mc, params, _ = load_weights(weights, cfg)
-    return make_dare(mc, cfg, sampler, steps).with_params(params)
+    return make_dare(mc, cfg, sampler, steps, votes).with_params(params)
 
 
 from dare_jax.planners import register  # noqa: E402
 
-register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, **_: load_dare(weights, cfg, sampler, steps)
-                 if weights else _no_weights())
+register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=1, **_:
+                 load_dare(weights, cfg, sampler, steps, votes) if weights else _no_weights())
 
 
 def _no_weights():
