@@ -134,3 +134,20 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config", "test",
                      "--steps", "2", "--set", "nosuch=1")
     assert rc == 1 and "nosuch" in err
+
+
+def test_card_remakes_the_corpus_commands():
+    """The model card's Reproduce block rebuilds each corpus's demos command from its meta."""
+    from dare_jax.train.card import _demos_command
+
+    part = {"producer": "dare_jax.data.demos", "maps": "M", "skip_maps": 100, "episodes": 4000, "seed": 0,
+            "max_steps": 256, "random_start": True, "shard": "0/4"}
+    assert _demos_command("c/p0", part) == ("dare-jax demos --maps M --skip-maps 100 --episodes 4000 --seed 0 "
+                                            "--max-steps 256 --shard 0/4 --out c/p0")
+    dag = {**part, "episodes": 320, "seed": 1, "first_episode": 100000, "takeover": "w.npz", "takeover_max": 96}
+    merged = {"merged": [{"corpus": "d.parts/part-0", "meta": {**dag, "shard": "0/2"}},
+                         {"corpus": "d.parts/part-1", "meta": {**dag, "shard": "1/2"}}]}
+    cmd = _demos_command("d", merged)
+    assert "--first-episode 100000 --takeover w.npz --takeover-max 96 --workers 2 --out d" in cmd
+    assert "--shard" not in cmd
+    assert _demos_command("x", {"producer": "tests"}).startswith("# x: written by tests")

@@ -56,6 +56,35 @@ def _changed(cfg: dict) -> str:
     return flags
 
 
+def _demos_command(path: str, meta: dict) -> str:
+    """The ``dare-jax demos`` command that regenerates a corpus, from its manifest meta."""
+    parts = meta.get("merged")
+    workers = None
+    if parts:  # merged from --workers parts: the first part's meta without its shard
+        metas = [x.get("meta", {}) for x in parts]
+        meta, workers = dict(metas[0]), len(metas)
+        meta.pop("shard", None)
+    if meta.get("producer") != "dare_jax.data.demos":
+        return f"# {path}: written by {meta.get('producer', 'an unknown producer')}"
+    cmd = (f"dare-jax demos --maps {meta['maps']} --skip-maps {meta.get('skip_maps', 0)} "
+           f"--episodes {meta['episodes']} --seed {meta['seed']} --max-steps {meta['max_steps']}")
+    if not meta.get("random_start", True):
+        cmd += " --no-random-start"
+    if meta.get("first_episode"):
+        cmd += f" --first-episode {meta['first_episode']}"
+    if meta.get("takeover"):
+        cmd += f" --takeover {meta['takeover']} --takeover-max {meta['takeover_max']}"
+    if meta.get("shard"):
+        cmd += f" --shard {meta['shard']}"
+    if workers:
+        cmd += f" --workers {workers}"
+    return cmd + f" --out {path}"
+
+
+def _is_takeover(meta: dict) -> bool:
+    return bool(meta.get("takeover")) or any(x.get("meta", {}).get("takeover") for x in meta.get("merged", []))
+
+
 def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
     import jax
 
@@ -75,10 +104,13 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| config | `{cfg['preset']}` preset: d {mc['d_model']} encoder x {mc['enc_layers']} layers, "
         f"d {mc['noise_d']} noise model x {mc['noise_layers']} layers, K = {mc['diffusion_steps']} |",
         f"| corpus | {', '.join(cfg['data'])}: {info.get('episodes')} episodes, {info.get('steps')} steps "
-        f"(ground-truth planner on DARE train maps, first 100 left out, random starts) |",
+        f"(ground-truth planner on DARE train maps, first 100 left out, random starts"
+        f"{'; with DAgger takeover episodes' if any(_is_takeover(m) for m in info.get('meta', [])) else ''}) |",
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
         f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
-        f"| samples seen | {meta['step'] * tc['batch_size']} |",
+        f"| samples seen | {meta['step'] * tc['batch_size']}"
+        f"{' (this run; plus those of the model it started from)' if cfg.get('init') else ''} |",
+        *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {vals[-1]['val_loss']:.4f} at step {vals[-1]['step']} |" if vals else "| validation loss | - |",
@@ -91,9 +123,9 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         lines.append(f"| closed-loop check | step {r['step']}: {r.get('rollout_success', 0):.0%} of "
                      f"{r.get('rollout_episodes')} episodes finished, {r.get('rollout_distance_m', float('nan')):.1f} m |")
     lines += ["", "## Reproduce", "", "```bash",
-              "dare-jax demos --maps ../shared/dare_maps/train --skip-maps 100 --episodes 4000 --seed 0 --out corpora/train4000 --workers 4",
+              *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
               f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
-              f"{_changed(cfg)}  # add --resume after a stop",
+              f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop",
               f"dare-jax export {run} --out {weights}", "```", ""]
     if eval_results and Path(eval_results).is_file():
         table = Path(eval_results).with_name("table.md")
