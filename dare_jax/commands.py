@@ -15,13 +15,14 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              limit: int | None = None, max_steps: int = 128, seed: int = 0, batch: int = 64,
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
              max_frontiers: int | None = None, sensor_footprint: int = 3, weights: str | None = None,
-             sampler: str = "ddim", ddim_steps: int | None = None, votes: int = 1) -> None:
+             sampler: str = "ddim", ddim_steps: int | None = None, votes: int | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
     ``--weights`` (an exported .npz or a training RUN folder) is what planner ``dare`` runs,
     with ``--sampler ddim|ddpm``, ``--ddim-steps`` and ``--votes V`` (execute the hop most
-    of V sampled plans choose; not in the paper); planner ``ariadne`` takes a
+    of V sampled plans choose; not in the paper; default: what the weight file says, see
+    ``export --votes``); planner ``ariadne`` takes a
     ``train-rl`` RUN folder there.
     """
     from dare_jax.cli import _setup_jax
@@ -202,8 +203,11 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
 
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
-           which: str = "best", card: bool = True, eval_results: Path | None = None) -> None:
+           which: str = "best", card: bool = True, eval_results: Path | None = None, votes: int = 1) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
+
+    ``--votes V`` records the planners' default for the file: sample V hop sequences per
+    plan and execute the majority's hop (``evaluate``, ``demo`` and the onboard planner).
 
     Also writes a model card beside it (OUT with .md: corpus, config, steps, samples seen,
     hardware, wall time, validation loss, the commands; ``--eval-results results.json``
@@ -221,8 +225,8 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     _, tc, cfg, raw = read_run_config(run)
     meta = {"run": str(run), "step": info["step"], "ema": ema, "which": which,
             "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
-            "data": raw.get("data"), "metrics": info.get("metrics")}
-    path = export_params(params, mc, cfg, out, meta)
+            "data": raw.get("data"), "metrics": info.get("metrics"), "votes": votes}
+    path = export_params(params, mc, cfg, out, meta, votes=votes)
     if card:
         from dare_jax.train.card import write_card
 

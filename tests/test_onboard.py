@@ -269,26 +269,28 @@ def test_graph_matches_jax_other_resolutions(cell, node):
 
 # ---- the planner ----------------------------------------------------------------------------------
 
-def test_planner_matches_jax_dare_planner(weights):
-    """Same noise as the JAX planner's key stream -> the same hop, step after step."""
+@pytest.mark.parametrize("votes", [1, 3])
+def test_planner_matches_jax_dare_planner(weights, votes):
+    """Same noise as the JAX planner's key stream -> the same hop, step after step (with
+    ``votes`` samples per plan, the same majority and the same path)."""
     from dare_jax.planners.dare import make_dare
 
     path, params, _ = weights
     cfg = TINY
     free, start = tiny_maps(2, 0)
     reset, step = env_fns(cfg)
-    dare = make_dare(MC, cfg)
+    dare = make_dare(MC, cfg, votes=votes)
     act = jax.jit(dare.act)
     state = reset(jax.random.key(1), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
     ps = dare.init(jax.random.key(5), state, params)
-    planner = OnboardPlanner.from_file(path, seed=0, max_frontiers=cfg.max_frontiers)
+    planner = OnboardPlanner.from_file(path, seed=0, max_frontiers=cfg.max_frontiers, votes=votes)
     res = cfg.cell_size
     origin = -np.asarray(start[0], np.float64) * res
     fallbacks = 0
     for t in range(6):
         _, k_s = jax.random.split(ps.key)
         k0, _ = jax.random.split(k_s)
-        noise = np.asarray(jax.random.normal(k0, (1, MC.pred_horizon, MC.action_dim), jnp.float32))
+        noise = np.asarray(jax.random.normal(k0, (votes, MC.pred_horizon, MC.action_dim), jnp.float32))
         robot_cell = np.asarray(state.graph.cells)[int(state.node)]
         wp = planner.plan(to_grid(np.asarray(state.belief)), res, origin, origin + (robot_cell + 0.5) * res,
                           noise=noise)

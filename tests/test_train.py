@@ -138,6 +138,17 @@ def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(DareError, match="not a readable"):
         load_weights(tmp_path / "junk.npz", TINY)
+    # a file's recommended votes are the planners' default; an explicit value wins
+    from dare_jax.onboard.planner import OnboardPlanner
+    from dare_jax.planners.dare import load_dare
+
+    f5 = export_params(params, mc, TINY, tmp_path / "w5.npz", votes=5)
+    assert "majority of 5" in load_dare(str(f5), TINY).description
+    assert "majority" not in load_dare(str(f5), TINY, votes=1).description
+    assert "majority" not in load_dare(str(f), TINY).description
+    assert OnboardPlanner.from_file(f5).votes == 5 and OnboardPlanner.from_file(f).votes == 1
+    with pytest.raises(DareError, match="votes"):
+        export_params(params, mc, TINY, tmp_path / "w0.npz", votes=0)
 
 
 def test_export_folds_coord_scale_into_the_embedding(tmp_path):

@@ -18,13 +18,22 @@ from dare_jax.onboard.weights import WeightsError, flatten, read_weights, unflat
 GRAPH_FIELDS = ("neighbour_radius",)
 
 
-def schedule_record(mc: ModelConfig) -> dict:
+def schedule_record(mc: ModelConfig, votes: int = 1) -> dict:
+    """The sampler settings a weight file carries: schedule, DDIM steps and ``votes`` (hop
+    sequences sampled per plan, majority executed; the planners' default for this file)."""
+    if int(votes) < 1:
+        raise DareError(f"votes must be >= 1, got {votes}")
     s = cosine_schedule(mc.diffusion_steps)
     return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
-            "alphas_cumprod": s["alphas_cumprod"].tolist()}
+            "votes": int(votes), "alphas_cumprod": s["alphas_cumprod"].tolist()}
 
 
-def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None) -> Path:
+def file_votes(manifest: dict | None) -> int:
+    """The votes a weight file recommends (1 for files written before votes existed, and RUN folders)."""
+    return int(((manifest or {}).get("schedule") or {}).get("votes", 1))
+
+
+def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1) -> Path:
     """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
     x and y), so the file's model has coord_scale 1 and any reader computes the same function."""
     tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
@@ -35,7 +44,7 @@ def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | Non
         k[:2] *= np.float32(mc.coord_scale)
         tree["encoder"]["embed"]["kernel"] = k
         mc = dataclasses.replace(mc, coord_scale=1.0)
-    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc), meta)
+    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes), meta)
 
 
 def _to_dict(tree):

@@ -76,7 +76,8 @@ class OnboardPlanner:
                  utility_range: float | None = None, sensor_range: float | None = None,
                  frontier_voxel: float | None = None, min_utility: int | None = None,
                  free_threshold: int = 25, occupied_threshold: int = 65, ddim_steps: int | None = None,
-                 seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None):
+                 seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None,
+                 votes: int | None = None):
         try:
             self.mc = ModelConfig.from_dict(manifest["model"])
             sched = np.asarray(manifest["schedule"]["alphas_cumprod"], np.float32)
@@ -87,6 +88,9 @@ class OnboardPlanner:
             raise
         except Exception as e:  # noqa: BLE001 - any mismatch of arrays and manifest
             raise OnboardWeightsError(f"the weights do not fit their manifest ({type(e).__name__}: {e})") from None
+        self.votes = int(manifest["schedule"].get("votes", 1) if votes is None else votes)
+        if self.votes < 1:
+            raise OnboardError(f"votes must be >= 1, got {votes}")
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
             raise OnboardWeightsError(f"model action_dim {self.mc.action_dim} does not fit neighbour_radius "
@@ -189,7 +193,9 @@ class OnboardPlanner:
 
     def plan(self, grid, resolution: float, origin, robot_xy, noise: np.ndarray | None = None) -> np.ndarray:
         """Waypoints float64[Tp - To + 1, 2]: world (x, y) of the nodes after each predicted hop (the
-        first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A]."""
+        first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A], or
+        [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, ties to
+        the earliest sample, and its sample's path is returned, as ``planners.dare``)."""
         t0 = time.perf_counter()
         try:
             res = float(resolution)
@@ -214,12 +220,24 @@ class OnboardPlanner:
         feat = self.policy.encoder(g.features, g.nbr, g.edge, g.robot)
         t2 = time.perf_counter()
         prev = feat if self.prev_feature is None else self.prev_feature
-        x = self.policy.sample(np.stack([prev, feat]), noise=noise, rng=self.rng)
-        hops = decode_hops(x, self.radius)[self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
-        decoded = int(hops[0])
-        ok = bool(g.edge[g.robot, decoded])
-        k = decoded if ok else fallback_choice(hops, g.edge[g.robot], g.offsets, settings.self_slot)
-        hops[0] = k
+        cond = np.stack([prev, feat])
+        if noise is not None and self.votes > 1:
+            noise = np.asarray(noise)
+            if noise.shape[0] != self.votes:
+                raise OnboardError(f"noise for {self.votes} votes needs shape [{self.votes}, Tp, A], got {noise.shape}")
+        picks = []
+        for v in range(self.votes):
+            x = self.policy.sample(cond, noise=None if noise is None else (noise[v] if self.votes > 1 else noise),
+                                   rng=self.rng)
+            hops = decode_hops(x, self.radius)[self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
+            decoded = int(hops[0])
+            ok = bool(g.edge[g.robot, decoded])
+            k = decoded if ok else fallback_choice(hops, g.edge[g.robot], g.offsets, settings.self_slot)
+            hops[0] = k
+            picks.append((k, x, hops, decoded, ok))
+        ks = [p[0] for p in picks]
+        counts = [ks.count(k) for k in ks]
+        k, x, hops, decoded, ok = picks[counts.index(max(counts))]
         self.prev_feature = feat
         self.steps += 1
         steps = np.cumsum(g.offsets[hops] * settings.node_cells, axis=0)  # (dx, dy) cells

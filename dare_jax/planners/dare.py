@@ -141,17 +141,19 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
 
 
 def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int = 1) -> Planner:
-    """A DARE planner with weights from an exported ``.npz`` or a training RUN folder."""
-    from dare_jax.model.export import load_weights
+              votes: int | None = None) -> Planner:
+    """A DARE planner with weights from an exported ``.npz`` or a training RUN folder;
+    ``votes`` None takes the file's recommendation (``export --votes``; 1 for a RUN)."""
+    from dare_jax.model.export import file_votes, load_weights
 
-    mc, params, _ = load_weights(weights, cfg)
+    mc, params, manifest = load_weights(weights, cfg)
+    votes = file_votes(manifest) if votes is None else int(votes)
     return make_dare(mc, cfg, sampler, steps, votes).with_params(params)
 
 
 from dare_jax.planners import register  # noqa: E402
 
-register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=1, **_:
+register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=None, **_:
                  load_dare(weights, cfg, sampler, steps, votes) if weights else _no_weights())
 
 

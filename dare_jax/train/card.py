@@ -108,6 +108,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"{'; with DAgger takeover episodes' if any(_is_takeover(m) for m in info.get('meta', [])) else ''}) |",
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
         f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
+        f"| sampler | DDIM, {mc['ddim_steps']} steps"
+        f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'} |",
         f"| samples seen | {meta['step'] * tc['batch_size']}"
         f"{' (this run; plus those of the model it started from)' if cfg.get('init') else ''} |",
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
@@ -126,7 +128,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
               *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
               f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
               f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop",
-              f"dare-jax export {run} --out {weights}", "```", ""]
+              f"dare-jax export {run} --out {weights} --which {meta['which']}"
+              f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}", "```", ""]
     if eval_results and Path(eval_results).is_file():
         table = Path(eval_results).with_name("table.md")
         lines += ["## Evaluation", ""]
