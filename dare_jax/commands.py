@@ -318,6 +318,22 @@ def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, m
     print(json.dumps(res))
 
 
+def export_rl(run: tyro.conf.Positional[Path], out: Path = Path("ariadne.npz"), card: bool = True,
+              eval_results: Path | None = None) -> None:
+    """Export a ``train-rl`` run's policy (latest checkpoint) to a NumPy .npz, with a model card
+    beside it (OUT with .md; ``--eval-results results.json`` adds the evaluation table).
+    ``dare-jax evaluate --planners ariadne --weights OUT`` runs it."""
+    from dare_jax.cli import _setup_jax
+
+    _setup_jax()
+    from dare_jax.rl.export import export_policy, write_card
+
+    path, meta = export_policy(run, out)
+    if card:
+        write_card(path.with_suffix(".md"), run, path, meta, eval_results)
+    print(json.dumps({"out": str(path), "bytes": path.stat().st_size, **meta}))
+
+
 def bench_rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, maps: str | None = None,
              seed: int = 0, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """ARiADNE training throughput: env steps/s of a collect + SAC-update iteration, and of collection alone."""
@@ -331,6 +347,7 @@ def bench_rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int 
 
 COMMANDS["train"] = train
 COMMANDS["train-rl"] = train_rl
+COMMANDS["export-rl"] = export_rl
 BENCH["rl"] = bench_rl
 BENCH["onboard"] = bench_onboard
 COMMANDS["sweep"] = sweep

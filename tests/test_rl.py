@@ -294,3 +294,19 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
     assert pl.uses_params and pl.params is not None
     np.testing.assert_array_equal(np.asarray(pl.params["pointer_key"]["kernel"]),
                                   np.asarray(a.sac.policy["pointer_key"]["kernel"]))
+    # export-rl: the policy as a weight file with a card; the planner loads it; DARE refuses it
+    w = tmp_path / "ariadne.npz"
+    assert cli.main(["export-rl", str(full), "--out", str(w)]) == 0
+    pf = get_planner("ariadne", CFG, weights=str(w))
+    for x, y in zip(_leaves(pl.params), _leaves(pf.params)):
+        np.testing.assert_array_equal(x, y)
+    card = w.with_suffix(".md").read_text()
+    assert "iteration 6" in card and "dare-jax train-rl --out" in card and f"environment steps | {6 * RC.n_envs * RC.collect_steps} " in card
+    with pytest.raises(DareError, match="ARiADNE weights"):
+        get_planner("dare", CFG, weights=str(w))
+    from dare_jax.onboard.weights import write_weights
+    from dare_jax.rl.export import load_policy_file
+
+    other = write_weights(tmp_path / "other.npz", {"a": np.zeros(1)}, {"d_model": 1}, CFG.to_dict(), {"kind": "none"})
+    with pytest.raises(DareError, match="not an ARiADNE"):
+        load_policy_file(str(other))

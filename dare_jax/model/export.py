@@ -64,6 +64,8 @@ def load_weights(path, cfg: EnvConfig | None = None) -> tuple[ModelConfig, dict,
         arrays, manifest = read_weights(p)
     except WeightsError as e:
         raise DareError(str(e)) from None
+    if isinstance(manifest.get("model"), dict) and manifest["model"].get("kind") == "ariadne":
+        raise DareError(f"{p} holds ARiADNE weights, not DARE's: use planner 'ariadne'")
     mc = ModelConfig.from_dict(manifest["model"])
     check_graph(manifest["graph"], cfg, str(p))
     return mc, jax.tree_util.tree_map(jnp.asarray, unflatten(arrays)), manifest

@@ -3,7 +3,8 @@
 The policy (``dare_jax.rl.networks.PolicyNet``) scores the robot node's neighbours; the
 argmax over the allowed ones (edges of the robot's node, the self edge only when it is the
 only one or the run allowed staying) is executed, so a hop is never refused. Weights come
-from a ``dare-jax train-rl`` RUN folder (``--weights RUN``: its latest checkpoint).
+from a ``dare-jax train-rl`` RUN folder (``--weights RUN``: its latest checkpoint) or a file
+written by ``dare-jax export-rl`` (``--weights FILE.npz``).
 """
 
 from __future__ import annotations
@@ -37,16 +38,24 @@ def make_ariadne(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool = False) -> P
 
 
 def load_ariadne(weights: str, cfg: EnvConfig) -> Planner:
-    from dare_jax.rl.loop import load_policy
+    from pathlib import Path
 
-    rc, _, params, _ = load_policy(weights, cfg)
+    if Path(weights).is_file():
+        from dare_jax.rl.export import load_policy_file
+
+        rc, params, _ = load_policy_file(weights, cfg)
+    else:
+        from dare_jax.rl.loop import load_policy
+
+        rc, _, params, _ = load_policy(weights, cfg)
     return make_ariadne(rc.model_config(), cfg, rc.allow_stay).with_params(params)
 
 
 def _no_weights():
     from dare_jax.errors import DareError
 
-    raise DareError("planner 'ariadne' needs weights: pass --weights RUN (a dare-jax train-rl run folder)")
+    raise DareError("planner 'ariadne' needs weights: pass --weights RUN (a dare-jax train-rl run folder) "
+                    "or an export-rl .npz")
 
 
 from dare_jax.planners import register  # noqa: E402

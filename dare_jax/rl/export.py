@@ -1,0 +1,110 @@
+"""ARiADNE weight files: the policy of a ``train-rl`` run as NumPy arrays, with a model card.
+
+The same container as DARE's (``dare_jax.onboard.weights``: arrays + JSON manifest with a
+checksum); the manifest's ``model`` is ``{"kind": "ariadne", "rl": RLConfig}`` and its
+``schedule`` ``{"kind": "none"}`` (no diffusion), so DARE's loaders refuse it by name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dare_jax.config import EnvConfig
+from dare_jax.errors import DareError
+from dare_jax.onboard.weights import WeightsError, flatten, read_weights, unflatten, write_weights
+from dare_jax.rl.config import RLConfig
+
+KIND = "ariadne"
+
+
+def _to_dict(tree):
+    return {k: _to_dict(v) for k, v in tree.items()} if hasattr(tree, "items") else tree
+
+
+def export_policy(run: Path, out: Path) -> tuple[Path, dict]:
+    """Write the latest policy of ``run`` to ``out``; returns (path, meta)."""
+    from dare_jax.rl.loop import load_policy, read_run_config
+
+    rc, env_cfg, params, info = load_policy(Path(run))
+    _, _, raw = read_run_config(Path(run))
+    recs = _records(run)
+    train = [r for r in recs if r.get("kind") == "train"]
+    meta = {"run": str(run), "iterations": info["step"], "preset": raw.get("preset"), "maps": raw.get("maps"),
+            "seed": raw.get("seed"), "env_steps": int(train[-1]["env_steps"]) if train else None,
+            "updates": int(train[-1]["updates"]) if train else None}
+    arrays = flatten(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params)))
+    path = write_weights(out, arrays, {"kind": KIND, "rl": rc.to_dict()}, env_cfg.to_dict(), {"kind": "none"}, meta)
+    return path, meta
+
+
+def is_ariadne_file(manifest: dict) -> bool:
+    return isinstance(manifest.get("model"), dict) and manifest["model"].get("kind") == KIND
+
+
+def load_policy_file(path, cfg: EnvConfig | None = None) -> tuple[RLConfig, dict, dict]:
+    """(RLConfig, policy params, manifest) of an exported ARiADNE ``.npz``."""
+    from dare_jax.model.export import check_graph
+
+    try:
+        arrays, manifest = read_weights(path)
+    except WeightsError as e:
+        raise DareError(str(e)) from None
+    if not is_ariadne_file(manifest):
+        raise DareError(f"{path} is not an ARiADNE weight file (a DARE file? use planner 'dare')")
+    rc = RLConfig.from_dict(manifest["model"]["rl"])
+    check_graph(manifest["graph"], cfg, str(path))
+    return rc, jax.tree_util.tree_map(jnp.asarray, unflatten(arrays)), manifest
+
+
+def _records(run) -> list[dict]:
+    f = Path(run) / "metrics.jsonl"
+    return [json.loads(x) for x in f.read_text().splitlines() if x.strip()] if f.is_file() else []
+
+
+def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
+    """The model card beside an exported ARiADNE file."""
+    from dare_jax.train.card import _cpu, training_time
+
+    raw = json.loads((Path(run) / "config.json").read_text())
+    rc = raw["rl"]
+    train = [r for r in _records(run) if r.get("kind") == "train"]
+    t = training_time(run)
+    n_ep = sum(int(r.get("episodes") or 0) for r in train)
+    tail = train[-max(1, len(train) // 10):]
+
+    def mean(key):
+        v = [float(r[key]) for r in tail if r.get(key) is not None and np.isfinite(float(r[key]))]
+        return float(np.mean(v)) if v else float("nan")
+
+    lines = [
+        f"# ARiADNE weights: `{weights.name}`", "",
+        f"Exported from `{run}` at iteration {meta['iterations']} (the SAC policy; greedy at test time).", "",
+        "| | |", "|---|---|",
+        f"| config | `{raw.get('preset')}` preset: d {rc['d_model']} encoder x {rc['enc_layers']} layers, "
+        f"{rc['n_envs']} environments x {rc['collect_steps']} hops, {rc['updates']} update(s) per iteration, "
+        f"batch {rc['batch_size']}, replay {rc['replay_size']}, lr {rc['lr']} |",
+        f"| training maps | {raw.get('maps')} ({rc['map_cells']} x {rc['map_cells']} cells, cap {rc['max_steps']} hops) |",
+        f"| iterations | {meta['iterations']} |",
+        f"| environment steps | {meta.get('env_steps')} ({n_ep} episodes ended) |",
+        f"| SAC updates | {meta.get('updates')} |",
+        f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
+        f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
+        f"| last tenth of training | success {mean('success_rate'):.0%}, return {mean('episode_return'):.2f}, "
+        f"distance {mean('episode_distance_m'):.1f} m per finished episode, log alpha {mean('log_alpha'):.2f} |",
+        "", "## Reproduce", "", "```bash",
+        f"dare-jax train-rl --out {run} --config {raw.get('preset')} --steps {meta['iterations']} "
+        f"--seed {raw.get('seed')} --maps {raw.get('maps')}  # add --resume after a stop",
+        f"dare-jax export-rl {run} --out {weights}", "```", ""]
+    if eval_results and Path(eval_results).is_file():
+        table = Path(eval_results).with_name("table.md")
+        lines += ["## Evaluation", ""]
+        if table.is_file():
+            lines += [table.read_text(), ""]
+    path.write_text("\n".join(lines))
+    return path
