@@ -176,7 +176,16 @@ def test_export_folds_coord_scale_into_the_embedding(tmp_path):
     assert np.abs(np.asarray(want)).max() > 0
 
 
-def test_dare_planner_explores_in_batched_rollouts():
+@pytest.fixture
+def no_compilation_cache():
+    """Writing this test's DARE rollout executables to the persistent cache segfaulted in XLA
+    (jax 0.10.2, a clean CI run, after the earlier tests of this file); compile them uncached."""
+    jax.config.update("jax_enable_compilation_cache", False)
+    yield
+    jax.config.update("jax_enable_compilation_cache", True)
+
+
+def test_dare_planner_explores_in_batched_rollouts(no_compilation_cache):
     import jax.numpy as jnp
 
     from dare_jax.env.rollout import rollout
