@@ -69,7 +69,7 @@ def _records(run) -> list[dict]:
 
 def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
     """The model card beside an exported ARiADNE file."""
-    from dare_jax.train.card import _cpu, training_time
+    from dare_jax.train.card import _cpu, evaluation_section, training_time
 
     raw = json.loads((Path(run) / "config.json").read_text())
     rc = raw["rl"]
@@ -101,10 +101,6 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"dare-jax train-rl --out {run} --config {raw.get('preset')} --steps {meta['iterations']} "
         f"--seed {raw.get('seed')} --maps {raw.get('maps')}  # add --resume after a stop",
         f"dare-jax export-rl {run} --out {weights}", "```", ""]
-    if eval_results and Path(eval_results).is_file():
-        table = Path(eval_results).with_name("table.md")
-        lines += ["## Evaluation", ""]
-        if table.is_file():
-            lines += [table.read_text(), ""]
+    lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path

@@ -81,6 +81,17 @@ def _demos_command(path: str, meta: dict) -> str:
     return cmd + f" --out {path}"
 
 
+def evaluation_section(eval_results: Path | None) -> list[str]:
+    """A card's "Evaluation" lines from an ``evaluate`` results.json (its table.md beside it)."""
+    if not (eval_results and Path(eval_results).is_file()):
+        return []
+    table = Path(eval_results).with_name("table.md")
+    lines = ["## Evaluation", ""] + ([table.read_text(), ""] if table.is_file() else [])
+    res = json.loads(Path(eval_results).read_text())
+    return lines + [f"Maps: {res['config']['maps']} ({res['config']['n_maps']}), seed {res['config']['seed']}, "
+                    f"step cap {res['config']['max_steps']}.", ""]
+
+
 def _is_takeover(meta: dict) -> bool:
     return bool(meta.get("takeover")) or any(x.get("meta", {}).get("takeover") for x in meta.get("merged", []))
 
@@ -130,13 +141,6 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
               f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop",
               f"dare-jax export {run} --out {weights} --which {meta['which']}"
               f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}", "```", ""]
-    if eval_results and Path(eval_results).is_file():
-        table = Path(eval_results).with_name("table.md")
-        lines += ["## Evaluation", ""]
-        if table.is_file():
-            lines += [table.read_text(), ""]
-        res = json.loads(Path(eval_results).read_text())
-        lines += [f"Maps: {res['config']['maps']} ({res['config']['n_maps']}), seed {res['config']['seed']}, "
-                  f"step cap {res['config']['max_steps']}.", ""]
+    lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path
