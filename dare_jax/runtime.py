@@ -29,10 +29,21 @@ def batch_sharding():
     return NamedSharding(mesh, PartitionSpec("batch"))
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
-    """Turn on JAX's persistent compilation cache (``$DARE_JAX_CACHE`` or ~/.cache/dare-jax/xla)."""
+CACHE_OFF = ("off", "0", "none", "false")
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache (``$DARE_JAX_CACHE`` or ~/.cache/dare-jax/xla).
+
+    ``DARE_JAX_CACHE=off`` turns it off instead (returns None), whatever ``path`` says: the
+    test suite runs that way, because with jax 0.10.2 on CPU, writing and reading cached
+    executables in one long process segfaulted XLA (clean-clone suite runs, at
+    ``executable.serialize()`` and at the cache read)."""
     import jax
 
+    if os.environ.get("DARE_JAX_CACHE", "").strip().lower() in CACHE_OFF:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
     path = Path(path or os.environ.get("DARE_JAX_CACHE") or Path.home() / ".cache" / "dare-jax" / "xla")
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))

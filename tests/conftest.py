@@ -1,4 +1,4 @@
-"""Test setup: the JAX compilation cache, and where the authors' maps are."""
+"""Test setup: the JAX compilation cache (off), and where the authors' maps are."""
 
 from __future__ import annotations
 
@@ -9,7 +9,17 @@ import pytest
 
 from dare_jax.runtime import enable_compilation_cache
 
-enable_compilation_cache(os.environ.get("DARE_JAX_CACHE") or Path(__file__).resolve().parents[1] / ".jax_cache")
+# No persistent compilation cache in the suite (also for the CLI commands and subprocesses the
+# tests start; they inherit the variable): with jax 0.10.2 on CPU, writing and reading cached
+# executables in this long process segfaulted XLA in clean-clone runs (serialize, deserialize,
+# and a compile after them). A clean clone starts with an empty cache, so it gained little.
+# DARE_JAX_TEST_CACHE=DIR turns it back on (at your own risk).
+if os.environ.get("DARE_JAX_TEST_CACHE"):
+    os.environ["DARE_JAX_CACHE"] = os.environ["DARE_JAX_TEST_CACHE"]
+    enable_compilation_cache(Path(os.environ["DARE_JAX_TEST_CACHE"]))
+else:
+    os.environ["DARE_JAX_CACHE"] = "off"
+    enable_compilation_cache()
 
 DARE_MAPS = Path(__file__).resolve().parents[1].parent / "shared" / "dare_maps" / "train"
 

@@ -28,7 +28,7 @@ def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
     script = textwrap.dedent(f"""
         import jax, numpy as np, jax.numpy as jnp
         from dare_jax.runtime import enable_compilation_cache, batch_sharding
-        enable_compilation_cache({str(ROOT / ".jax_cache")!r})
+        enable_compilation_cache()  # off in the suite (DARE_JAX_CACHE=off, see conftest)
         from dare_jax.data.corpus import CorpusReader
         from dare_jax.model.config import preset
         from dare_jax.model.graph_batch import FlatGraph
@@ -176,17 +176,10 @@ def test_export_folds_coord_scale_into_the_embedding(tmp_path):
     assert np.abs(np.asarray(want)).max() > 0
 
 
-@pytest.fixture
-def no_compilation_cache():
-    """Writing this test's DARE rollout executables to the persistent cache segfaulted in XLA
-    (jax 0.10.2, a clean CI run, after the earlier tests of this file); compile them uncached."""
-    jax.config.update("jax_enable_compilation_cache", False)
-    yield
-    jax.config.update("jax_enable_compilation_cache", True)
-
-
-def test_dare_planner_explores_in_batched_rollouts(no_compilation_cache):
+DARE_ROLLOUT_CHECK = textwrap.dedent("""
+    import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from dare_jax.env.rollout import rollout
     from dare_jax.model.config import preset
@@ -204,11 +197,24 @@ def test_dare_planner_explores_in_batched_rollouts(no_compilation_cache):
     assert int(np.asarray(st.refused).sum()) == 0
     plan = np.asarray(tr.plan)
     assert (plan[:, :, 0] >= 0).all() and (plan[:, :, 7:] == -1).all()
-    # same keys, same episode; other keys, another one
+    # same keys, same episode
     st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
     np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
-    # (--votes is covered by test_onboard's JAX/NumPy parity with votes=3 and the majority test:
-    # a votes=3 rollout here crashed XLA's compilation-cache write once in CI, jax 0.10.2)
+    print("ok", np.asarray(st.distance).tolist())
+""")
+
+
+def test_dare_planner_explores_in_batched_rollouts():
+    """A DARE policy drives batched rollouts: every hop on an edge, same keys same episode.
+
+    Runs in its own process. In a full suite run (jax 0.10.2, CPU), compiling this rollout
+    after the earlier tests corrupted XLA's heap: the next compile or the compilation-cache
+    write segfaulted (three clean-clone runs; the test passes alone). Isolating it keeps the
+    rest of the suite's process sound; votes stay covered by test_onboard's parity test."""
+    repo = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-c", DARE_ROLLOUT_CHECK], cwd=repo, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stdout[-2000:] + r.stderr[-4000:]
 
 
 def test_majority_vote_takes_the_most_common_hop_earliest_on_ties():
