@@ -310,3 +310,13 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
     other = write_weights(tmp_path / "other.npz", {"a": np.zeros(1)}, {"d_model": 1}, CFG.to_dict(), {"kind": "none"})
     with pytest.raises(DareError, match="not an ARiADNE"):
         load_policy_file(str(other))
+
+
+def test_card_reproduce_line_names_the_overrides():
+    from dare_jax.rl.export import _overrides
+
+    run = {"preset": "test", "rl": RC.to_dict()}
+    assert _overrides(run) == ""
+    changed = dict(run, rl=dict(RC.to_dict(), n_envs=7, allow_stay=True))
+    assert _overrides(changed) == " --set n_envs=7 allow_stay=true"
+    assert _overrides({"preset": "gone", "rl": {}}) == ""

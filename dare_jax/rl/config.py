@@ -102,9 +102,12 @@ class RLConfig(JsonConfig):
 
 PRESETS: dict[str, RLConfig] = {
     "paper": RLConfig(),
-    # a quarter of the width, 4 layers, a higher learning rate: hours on this 2-core machine
-    "cpu": RLConfig(d_model=64, enc_layers=4, enc_heads=4, enc_ffn=128, lr=1e-4, alpha_lr=1e-4, batch_size=64,
-                    replay_size=4000, n_envs=8, collect_steps=2, warmup=256, log_every=10, ckpt_every=100),
+    # an eighth of the width, 2 layers, batch 32, 128 hops and 2 updates per iteration, a
+    # higher learning rate: what 2 CPU cores train in an hour (measured here: one update
+    # 1.2 s, 32 hops 0.27 s; at d 64 x 4 layers and batch 64 an update took 8.8 s)
+    "cpu": RLConfig(d_model=32, enc_layers=2, enc_heads=4, enc_ffn=64, lr=3e-4, alpha_lr=3e-4, batch_size=32,
+                    replay_size=10_000, n_envs=32, collect_steps=4, updates=2, warmup=1024, log_every=10,
+                    ckpt_every=50),
     # tiny, for the test suite: a 40 m world, seconds
     "test": RLConfig(d_model=16, enc_layers=1, enc_heads=2, enc_ffn=32, lr=1e-3, alpha_lr=1e-2, batch_size=8,
                      replay_size=64, target_every=4, n_envs=2, collect_steps=2, updates=1, warmup=4,

@@ -33,11 +33,8 @@ def export_policy(run: Path, out: Path) -> tuple[Path, dict]:
 
     rc, env_cfg, params, info = load_policy(Path(run))
     _, _, raw = read_run_config(Path(run))
-    recs = _records(run)
-    train = [r for r in recs if r.get("kind") == "train"]
     meta = {"run": str(run), "iterations": info["step"], "preset": raw.get("preset"), "maps": raw.get("maps"),
-            "seed": raw.get("seed"), "env_steps": int(train[-1]["env_steps"]) if train else None,
-            "updates": int(train[-1]["updates"]) if train else None}
+            "seed": raw.get("seed"), "env_steps": info["env_steps"], "updates": info["updates"]}
     arrays = flatten(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params)))
     path = write_weights(out, arrays, {"kind": KIND, "rl": rc.to_dict()}, env_cfg.to_dict(), {"kind": "none"}, meta)
     return path, meta
@@ -67,13 +64,28 @@ def _records(run) -> list[dict]:
     return [json.loads(x) for x in f.read_text().splitlines() if x.strip()] if f.is_file() else []
 
 
+def _overrides(raw: dict) -> str:
+    """`` --set F=V ...`` for the RL fields where the run differs from its preset ('' if none)."""
+    from dare_jax.rl.config import PRESETS
+
+    preset = PRESETS.get(raw.get("preset"))
+    if preset is None:
+        return ""
+    base = preset.to_dict()
+    diff = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in raw["rl"].items() if base.get(k) != v]
+    return (" --set " + " ".join(diff)) if diff else ""
+
+
 def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
     """The model card beside an exported ARiADNE file."""
     from dare_jax.train.card import _cpu, evaluation_section, training_time
 
     raw = json.loads((Path(run) / "config.json").read_text())
     rc = raw["rl"]
-    train = [r for r in _records(run) if r.get("kind") == "train"]
+    # one record per logged iteration up to the exported one (a resumed session logs again
+    # the iterations after its last checkpoint: the later record wins)
+    by_step = {int(r["step"]): r for r in _records(run) if r.get("kind") == "train"}
+    train = [by_step[k] for k in sorted(by_step) if k <= meta["iterations"]]
     t = training_time(run)
     n_ep = sum(int(r.get("episodes") or 0) for r in train)
     tail = train[-max(1, len(train) // 10):]
@@ -82,6 +94,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         v = [float(r[key]) for r in tail if r.get(key) is not None and np.isfinite(float(r[key]))]
         return float(np.mean(v)) if v else float("nan")
 
+    sets = _overrides(raw)
     lines = [
         f"# ARiADNE weights: `{weights.name}`", "",
         f"Exported from `{run}` at iteration {meta['iterations']} (the SAC policy; greedy at test time).", "",
@@ -99,7 +112,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"distance {mean('episode_distance_m'):.1f} m per finished episode, log alpha {mean('log_alpha'):.2f} |",
         "", "## Reproduce", "", "```bash",
         f"dare-jax train-rl --out {run} --config {raw.get('preset')} --steps {meta['iterations']} "
-        f"--seed {raw.get('seed')} --maps {raw.get('maps')}  # add --resume after a stop",
+        f"--seed {raw.get('seed')} --maps {raw.get('maps')}{sets}  # add --resume after a stop",
         f"dare-jax export-rl {run} --out {weights}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))

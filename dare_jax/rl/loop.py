@@ -145,7 +145,8 @@ def load_policy(run: Path, cfg: EnvConfig | None = None):
     check_graph(env_cfg.to_dict(), cfg, str(run))
     mgr = manager(run)
     st = ckpt.restore(mgr, abstract_state(rc, env_cfg))
-    return rc, env_cfg, jax.tree_util.tree_map(jnp.asarray, st.sac.policy), {"run": str(run), "step": int(st.step)}
+    info = {"run": str(run), "step": int(st.step), "env_steps": int(st.env_steps), "updates": int(st.sac.updates)}
+    return rc, env_cfg, jax.tree_util.tree_map(jnp.asarray, st.sac.policy), info
 
 
 def _stat_totals(s: EpisodeStats) -> tuple[int, int, float, float]:
