@@ -19,10 +19,10 @@ demo: $(STAMP)
 	$(BIN)/dare-jax demo --out outputs/demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m tests.run_suite
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m tests.run_suite -m slow
 
 bench: $(STAMP)
 	$(BIN)/dare-jax bench env --json

@@ -302,6 +302,7 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
         np.testing.assert_array_equal(x, y)
     card = w.with_suffix(".md").read_text()
     assert "iteration 6" in card and "dare-jax train-rl --out" in card and f"environment steps | {6 * RC.n_envs * RC.collect_steps} " in card
+    assert "environment steps/s with the updates" in card and "--set" not in card
     with pytest.raises(DareError, match="ARiADNE weights"):
         get_planner("dare", CFG, weights=str(w))
     from dare_jax.onboard.weights import write_weights

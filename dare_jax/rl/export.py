@@ -64,6 +64,11 @@ def _records(run) -> list[dict]:
     return [json.loads(x) for x in f.read_text().splitlines() if x.strip()] if f.is_file() else []
 
 
+def _median(records: list[dict], key: str) -> float:
+    v = [float(r[key]) for r in records if r.get(key) is not None and np.isfinite(float(r[key]))]
+    return float(np.median(v)) if v else float("nan")
+
+
 def _overrides(raw: dict) -> str:
     """`` --set F=V ...`` for the RL fields where the run differs from its preset ('' if none)."""
     from dare_jax.rl.config import PRESETS
@@ -106,6 +111,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| iterations | {meta['iterations']} |",
         f"| environment steps | {meta.get('env_steps')} ({n_ep} episodes ended) |",
         f"| SAC updates | {meta.get('updates')} |",
+        f"| throughput | {_median(train, 'env_steps_per_s'):.1f} environment steps/s with the updates "
+        f"(median of the logged windows) |",
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| last tenth of training | success {mean('success_rate'):.0%}, return {mean('episode_return'):.2f}, "

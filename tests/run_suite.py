@@ -1,0 +1,54 @@
+"""Run the test suite one pytest process per test file, two at a time (``make test``).
+
+Why not one process: with jax 0.10.2 on CPU, the full suite in one pytest process
+segfaulted inside XLA late in the run (at a compile, at ``executable.serialize()`` and at a
+cache read, in tests/test_train.py after all the files before it; every file passes on its
+own). A process per file keeps XLA's state small, and two at a time use both cores
+(compiles are mostly single-threaded). Arguments after the script go to every pytest call
+(e.g. ``-m slow``); the exit status is non-zero when any file fails.
+
+    python -m tests.run_suite [PYTEST ARGS ...]
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+NO_TESTS = 5  # pytest: no tests collected (e.g. every test of the file deselected)
+
+
+def _run(path: Path, args: list[str]) -> tuple[Path, int, str, float]:
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(path.relative_to(ROOT)),
+                        *args], cwd=ROOT, capture_output=True, text=True)
+    return path, r.returncode, r.stdout + r.stderr, time.perf_counter() - t0
+
+
+def main(argv: list[str]) -> int:
+    files = sorted((ROOT / "tests").glob("test_*.py"))
+    # the slowest files first, so the two workers finish together
+    first = {"test_train.py": 0, "test_rl.py": 1, "test_cli.py": 2, "test_onboard.py": 3}
+    files.sort(key=lambda p: first.get(p.name, 99))
+    jobs = int(os.environ.get("DARE_JAX_TEST_JOBS", "2"))
+    t0, failed = time.perf_counter(), []
+    with ThreadPoolExecutor(jobs) as pool:
+        for path, rc, out, dt in pool.map(lambda p: _run(p, argv), files):
+            ok = rc in (0, NO_TESTS)
+            last = out.strip().splitlines()[-1] if out.strip() else ""
+            print(f"{'ok  ' if ok else 'FAIL'} {path.name:32s} {dt:6.1f} s  {last}", flush=True)
+            if not ok:
+                failed.append(path.name)
+                print(out[-20000:], flush=True)
+    print(f"{len(files) - len(failed)}/{len(files)} test files passed in {time.perf_counter() - t0:.0f} s"
+          + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
