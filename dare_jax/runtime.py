@@ -35,10 +35,8 @@ CACHE_OFF = ("off", "0", "none", "false")
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache (``$DARE_JAX_CACHE`` or ~/.cache/dare-jax/xla).
 
-    ``DARE_JAX_CACHE=off`` turns it off instead (returns None), whatever ``path`` says: the
-    test suite runs that way, because with jax 0.10.2 on CPU, writing and reading cached
-    executables in one long process segfaulted XLA (clean-clone suite runs, at
-    ``executable.serialize()`` and at the cache read)."""
+    ``DARE_JAX_CACHE=off`` turns it off instead (returns None), whatever ``path`` says. The
+    test suite runs that way (see tests/conftest.py)."""
     import jax
 
     if os.environ.get("DARE_JAX_CACHE", "").strip().lower() in CACHE_OFF:

@@ -10,10 +10,10 @@ import pytest
 from dare_jax.runtime import enable_compilation_cache
 
 # No persistent compilation cache in the suite (also for the CLI commands and subprocesses the
-# tests start; they inherit the variable): with jax 0.10.2 on CPU, writing and reading cached
-# executables in this long process segfaulted XLA in clean-clone runs (serialize, deserialize,
-# and a compile after them). A clean clone starts with an empty cache, so it gained little.
-# DARE_JAX_TEST_CACHE=DIR turns it back on (at your own risk).
+# tests start; they inherit the variable). The single-process suite segfaulted inside XLA
+# (jax 0.10.2, CPU), first at cache writes and reads, then also with the cache off: the fix is
+# one process per file (tests/run_suite.py); the cache stays off because a clean clone starts
+# with it empty anyway. DARE_JAX_TEST_CACHE=DIR turns it back on.
 if os.environ.get("DARE_JAX_TEST_CACHE"):
     os.environ["DARE_JAX_CACHE"] = os.environ["DARE_JAX_TEST_CACHE"]
     enable_compilation_cache(Path(os.environ["DARE_JAX_TEST_CACHE"]))

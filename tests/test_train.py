@@ -176,10 +176,8 @@ def test_export_folds_coord_scale_into_the_embedding(tmp_path):
     assert np.abs(np.asarray(want)).max() > 0
 
 
-DARE_ROLLOUT_CHECK = textwrap.dedent("""
-    import jax
+def test_dare_planner_explores_in_batched_rollouts():
     import jax.numpy as jnp
-    import numpy as np
 
     from dare_jax.env.rollout import rollout
     from dare_jax.model.config import preset
@@ -200,21 +198,6 @@ DARE_ROLLOUT_CHECK = textwrap.dedent("""
     # same keys, same episode
     st2, _ = rollout(pl, keys, jnp.asarray(free), jnp.asarray(start), TINY, 12)
     np.testing.assert_array_equal(np.asarray(st.distance), np.asarray(st2.distance))
-    print("ok", np.asarray(st.distance).tolist())
-""")
-
-
-def test_dare_planner_explores_in_batched_rollouts():
-    """A DARE policy drives batched rollouts: every hop on an edge, same keys same episode.
-
-    Runs in its own process. In a full suite run (jax 0.10.2, CPU), compiling this rollout
-    after the earlier tests corrupted XLA's heap: the next compile or the compilation-cache
-    write segfaulted (three clean-clone runs; the test passes alone). Isolating it keeps the
-    rest of the suite's process sound; votes stay covered by test_onboard's parity test."""
-    repo = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "-c", DARE_ROLLOUT_CHECK], cwd=repo, capture_output=True,
-                       text=True, timeout=900)
-    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stdout[-2000:] + r.stderr[-4000:]
 
 
 def test_majority_vote_takes_the_most_common_hop_earliest_on_ties():

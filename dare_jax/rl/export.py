@@ -64,8 +64,12 @@ def _records(run) -> list[dict]:
     return [json.loads(x) for x in f.read_text().splitlines() if x.strip()] if f.is_file() else []
 
 
+def _finite(records: list[dict], key: str) -> list[float]:
+    return [float(r[key]) for r in records if r.get(key) is not None and np.isfinite(float(r[key]))]
+
+
 def _median(records: list[dict], key: str) -> float:
-    v = [float(r[key]) for r in records if r.get(key) is not None and np.isfinite(float(r[key]))]
+    v = _finite(records, key)
     return float(np.median(v)) if v else float("nan")
 
 
@@ -96,7 +100,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
     tail = train[-max(1, len(train) // 10):]
 
     def mean(key):
-        v = [float(r[key]) for r in tail if r.get(key) is not None and np.isfinite(float(r[key]))]
+        v = _finite(tail, key)
         return float(np.mean(v)) if v else float("nan")
 
     sets = _overrides(raw)
