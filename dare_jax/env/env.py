@@ -77,13 +77,12 @@ def step(state: EnvState, target: jax.Array, cfg: EnvConfig) -> tuple[EnvState, 
     node = jnp.where(move, target, state.node).astype(jnp.int32)
     visited = state.visited.at[node].set(True)
 
-    def moved(_):
-        return _observe(state.belief, state.free_gt, state.start, node, visited, cfg)
-
-    def stayed(_):
-        return state.belief, state.graph
-
-    belief, graph = jax.lax.cond(move, moved, stayed, None)
+    # Sense and rebuild unconditionally. When the robot does not move, its node is already
+    # visited and sensing again from it reveals nothing new, so this returns the same belief
+    # and graph as keeping the old ones. A ``lax.cond`` would skip the work only outside
+    # ``vmap``; under ``vmap`` (every rollout) it becomes a select over both branches and
+    # made the batched step ~1.5x slower.
+    belief, graph = _observe(state.belief, state.free_gt, state.start, node, visited, cfg)
     new = state.replace(
         belief=belief, node=node, visited=visited, graph=graph,
         distance=state.distance + jnp.where(move, length, 0.0),

@@ -2,8 +2,23 @@
 
 Every ray walks its precomputed line from the robot cell; it reveals ground-truth cells
 in order, including the first occupied one, and stops there (or when it leaves the map).
-The end cell of a ray is never revealed. Overlapping rays are merged with a scatter-max
-of a reveal mask, then the belief takes ground truth wherever the mask is set.
+The end cell of a ray is never revealed.
+
+Everything happens in a fixed window around the robot, so every index is static:
+
+* the ground truth is read into an S x S window centred on the robot (cells off the
+  map read as occupied: a ray that leaves the map never re-enters it, so stopping it
+  there changes nothing, and off-map cells are masked out of the result);
+* each ray's cells are gathered from the window and a prefix count of occupied cells
+  says which the ray reaches;
+* overlapping rays are merged without a scatter: cell c is revealed when any ray
+  reaches it, and rays that reach c along the same cells share one answer, so each
+  cell ORs over one representative per distinct path to it (1-7 of them, 18 k in all
+  for 720 rays of 50 cells, against 46 k ray cells), grouped by that count;
+* the window is dilated (3 x 3 footprint) and placed back into the map.
+
+This replaced a scatter of all ray cells into the map (1.6x faster on the CPU, same
+result: ``tests/test_env_parity.py``).
 """
 
 from __future__ import annotations
@@ -12,32 +27,77 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dare_jax.config import EnvConfig
 from dare_jax.env.lines import ray_table
 from dare_jax.env.types import FREE, OCCUPIED
 
 
+@functools.lru_cache(maxsize=None)
+def window_tables(n_rays: int, radius_cells: int, footprint: int):
+    """Static tables of the windowed lidar (NumPy):
+
+    - ``half``: window half-size (longest ray offset + footprint // 2), S = 2 half + 1;
+    - ``ray_idx int32[R, L]``: flat window index of each ray cell (0 on padding);
+    - ``ray_ok bool[R, L]``;
+    - ``groups``: list of ``int32[n_m, m]``: for the cells reached along m distinct paths,
+      the flat (r * L + i) ray positions of one representative per path;
+    - ``slot int32[S * S]``: where each window cell's answer lies in the concatenated group
+      results (the number of such cells, a False sentinel, when no ray reaches it).
+    """
+    off, ok = ray_table(n_rays, radius_cells)
+    r_n, l_n, _ = off.shape
+    half = int(np.abs(off[ok]).max()) + footprint // 2
+    s = 2 * half + 1
+    ray_idx = np.where(ok, (off[..., 1] + half) * s + (off[..., 0] + half), 0).astype(np.int32)
+    node_of: dict[tuple[int, int], int] = {}  # (parent path, cell) -> path id
+    reps: dict[int, list[int]] = {}  # cell -> one ray position per distinct path
+    for r in range(r_n):
+        parent = -1
+        for i in range(l_n):
+            if not ok[r, i]:
+                break
+            key = (parent, int(ray_idx[r, i]))
+            if key not in node_of:
+                node_of[key] = len(node_of)
+                reps.setdefault(int(ray_idx[r, i]), []).append(r * l_n + i)
+            parent = node_of[key]
+    by_m: dict[int, list[int]] = {}
+    for cell in sorted(reps):
+        by_m.setdefault(len(reps[cell]), []).append(cell)
+    groups, order = [], []
+    for m in sorted(by_m):
+        groups.append(np.array([reps[c] for c in by_m[m]], np.int32))
+        order.extend(by_m[m])
+    slot = np.full(s * s, len(order), np.int32)
+    slot[np.array(order)] = np.arange(len(order))
+    return half, ray_idx, ok, tuple(groups), slot
+
+
 def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
     """bool[H, W]: cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``."""
-    off, valid = ray_table(cfg.n_rays, cfg.sensor_cells)
+    half, ray_idx, ok, groups, slot = window_tables(cfg.n_rays, cfg.sensor_cells, cfg.sensor_footprint)
+    s = 2 * half + 1
     h, w = free_gt.shape
-    xs = robot_cell[0] + jnp.asarray(off[..., 0])
-    ys = robot_cell[1] + jnp.asarray(off[..., 1])
-    inb = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h) & jnp.asarray(valid)
-    occ = ~free_gt[jnp.clip(ys, 0, h - 1), jnp.clip(xs, 0, w - 1)]
+    ys = robot_cell[1] - half + jnp.arange(s)
+    xs = robot_cell[0] - half + jnp.arange(s)
+    on_map = ((ys >= 0) & (ys < h))[:, None] & ((xs >= 0) & (xs < w))[None, :]
+    window = free_gt[jnp.clip(ys, 0, h - 1)][:, jnp.clip(xs, 0, w - 1)] & on_map  # off map: occupied
+    occ = ~window.reshape(-1)[jnp.asarray(ray_idx)]  # [R, L]
     # A cell is reached when no earlier cell of its ray was occupied (the ray stops at the
-    # first occupied cell, which it still reveals). Rays only move away from the robot,
-    # so once a ray leaves the map it never re-enters: ``inb`` needs no prefix.
-    occ_before = jnp.cumsum(occ, axis=1) - occ
-    seen = inb & (occ_before == 0)
-    flat = jnp.where(seen, ys * w + xs, h * w)  # out-of-range index -> dropped
-    mask = jnp.zeros(h * w, jnp.bool_).at[flat.reshape(-1)].set(True, mode="drop").reshape(h, w)
+    # first occupied cell, which it still reveals).
+    reached = (jnp.asarray(ok) & (jnp.cumsum(occ, axis=1) - occ == 0)).reshape(-1)
+    merged = jnp.concatenate([reached[jnp.asarray(g)].any(axis=1) for g in groups] + [jnp.zeros(1, bool)])
+    mask = merged[jnp.asarray(slot)].reshape(s, s) & on_map
     if cfg.sensor_footprint == 3:  # the authors' "3x3 aoe sensor to fix discretization error"
         m = jnp.pad(mask, 1)
-        mask = functools.reduce(jnp.logical_or, [m[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-                                                 for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
-    return mask
+        mask = functools.reduce(jnp.logical_or, [m[1 + dy:1 + dy + s, 1 + dx:1 + dx + s]
+                                                 for dy in (-1, 0, 1) for dx in (-1, 0, 1)]) & on_map
+    # Window -> map: the window's top-left cell is robot - half, i.e. robot in a map padded by half.
+    canvas = jax.lax.dynamic_update_slice(jnp.zeros((h + 2 * half, w + 2 * half), jnp.bool_), mask,
+                                          (robot_cell[1], robot_cell[0]))
+    return canvas[half:half + h, half:half + w]
 
 
 def sense(belief: jax.Array, free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
