@@ -9,16 +9,16 @@ Everything happens in a fixed window around the robot, so every index is static:
 * the ground truth is read into an S x S window centred on the robot (cells off the
   map read as occupied: a ray that leaves the map never re-enters it, so stopping it
   there changes nothing, and off-map cells are masked out of the result);
-* each ray's cells are gathered from the window and a prefix count of occupied cells
-  says which the ray reaches;
+* each ray's cells are gathered from the window, and its first occupied cell says
+  which cells it reaches;
 * overlapping rays are merged without a scatter: cell c is revealed when any ray
   reaches it, and rays that reach c along the same cells share one answer, so each
   cell ORs over one representative per distinct path to it (1-7 of them, 18 k in all
   for 720 rays of 50 cells, against 46 k ray cells), grouped by that count;
 * the window is dilated (3 x 3 footprint) and placed back into the map.
 
-This replaced a scatter of all ray cells into the map (1.6x faster on the CPU, same
-result: ``tests/test_env_parity.py``).
+This replaced a scatter of all ray cells into the map and a cumsum along the rays (3x
+faster on the CPU, same result: ``tests/test_env_parity.py``).
 """
 
 from __future__ import annotations
@@ -86,8 +86,11 @@ def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> ja
     window = free_gt[jnp.clip(ys, 0, h - 1)][:, jnp.clip(xs, 0, w - 1)] & on_map  # off map: occupied
     occ = ~window.reshape(-1)[jnp.asarray(ray_idx)]  # [R, L]
     # A cell is reached when no earlier cell of its ray was occupied (the ray stops at the
-    # first occupied cell, which it still reveals).
-    reached = (jnp.asarray(ok) & (jnp.cumsum(occ, axis=1) - occ == 0)).reshape(-1)
+    # first occupied cell, which it still reveals). The first occupied position is a plain
+    # min-reduce: a cumsum or argmax here cost 2-4x the whole rest of the lidar on the CPU.
+    pos = jnp.arange(occ.shape[1], dtype=jnp.int32)
+    first = jnp.min(jnp.where(occ, pos, occ.shape[1]), axis=1)
+    reached = (jnp.asarray(ok) & (pos <= first[:, None])).reshape(-1)
     merged = jnp.concatenate([reached[jnp.asarray(g)].any(axis=1) for g in groups] + [jnp.zeros(1, bool)])
     mask = merged[jnp.asarray(slot)].reshape(s, s) & on_map
     if cfg.sensor_footprint == 3:  # the authors' "3x3 aoe sensor to fix discretization error"

@@ -72,59 +72,67 @@ def edge_table(belief: jax.Array, cells: jax.Array, valid: jax.Array, cfg: EnvCo
     return inside & valid[:, None] & valid[nbr] & (los | rev)
 
 
-def _neighbour_values(x: jax.Array, cfg: EnvConfig, fill) -> jax.Array:
-    """x[..., N] on the lattice -> [..., N, K]: the value at each lattice neighbour.
+def _edge_planes(edges: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """edges bool[..., N, K] -> bool[..., K, lattice_h, lattice_w]: one lattice plane per neighbour slot."""
+    planes = jnp.moveaxis(edges, -1, -2)
+    return planes.reshape(planes.shape[:-1] + (cfg.lattice_h, cfg.lattice_w))
 
-    Static shifted slices of the (lattice_h, lattice_w) grid instead of gathers.
+
+def _relax(dist: jax.Array, planes: jax.Array, cfg: EnvConfig, skip_self: bool = False):
+    """One Bellman-Ford sweep on the lattice grid: ``(best, k)`` with ``best[..., i, j]`` the
+    least ``dist[neighbour k] + length[k]`` over the node's edges (INF when none) and ``k``
+    the first slot attaining it.
+
+    A running minimum over the K shifted grids, which XLA fuses into one elementwise loop;
+    gathering an [N, K] table and reducing it was 3x slower on the CPU.
     """
     r = cfg.neighbour_radius
     h, w = cfg.lattice_h, cfg.lattice_w
-    grid = x.reshape(x.shape[:-1] + (h, w))
-    pad = [(0, 0)] * (grid.ndim - 2) + [(r, r), (r, r)]
-    g = jnp.pad(grid, pad, constant_values=fill)
-    cols = [g[..., r + di:r + di + h, r + dj:r + dj + w].reshape(x.shape)
-            for dj, di in lattice.neighbour_offsets(cfg).tolist()]
-    return jnp.stack(cols, axis=-1)
+    pad = [(0, 0)] * (dist.ndim - 2) + [(r, r), (r, r)]
+    g = jnp.pad(dist, pad, constant_values=INF)
+    lengths = lattice.edge_lengths(cfg)
+    best = jnp.full(dist.shape, INF)
+    arg = jnp.full(dist.shape, cfg.n_neighbours, jnp.int32)
+    for k, (dj, di) in enumerate(lattice.neighbour_offsets(cfg).tolist()):
+        if skip_self and k == lattice.self_slot(cfg):
+            continue
+        cand = jnp.where(planes[..., k, :, :], g[..., r + di:r + di + h, r + dj:r + dj + w] + lengths[k], INF)
+        better = cand < best  # strict: ties keep the first slot, as argmin does
+        best = jnp.where(better, cand, best)
+        arg = jnp.where(better, k, arg)
+    return best, arg
+
+
+def _bellman_ford(planes: jax.Array, dist0: jax.Array, cfg: EnvConfig) -> jax.Array:
+    def relax(carry):
+        dist, _ = carry
+        new = jnp.minimum(dist, _relax(dist, planes, cfg)[0])
+        return new, (new < dist - 1e-4).any()
+
+    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
+    return dist
 
 
 def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig):
     """Bellman-Ford over the lattice edges: (dist float32[N] metres, pred int32[N])."""
     nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])
-    length = jnp.asarray(lattice.edge_lengths(cfg))
-    n = cfg.n_nodes
-    dist0 = jnp.full(n, INF).at[source].set(0.0)
-
-    def relax(carry):
-        dist, _ = carry
-        best = jnp.where(edges, _neighbour_values(dist, cfg, INF) + length, INF).min(axis=1)
-        new = jnp.minimum(dist, best)
-        return new, (new < dist - 1e-4).any()
-
-    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
+    n, shape = cfg.n_nodes, (cfg.lattice_h, cfg.lattice_w)
+    planes = _edge_planes(edges, cfg)
+    dist = _bellman_ford(planes, jnp.full(n, INF).at[source].set(0.0).reshape(shape), cfg)
     # predecessor: the neighbour through which the distance is attained (never the self edge)
-    not_self = jnp.arange(cfg.n_neighbours) != lattice.self_slot(cfg)
-    cand = jnp.where(edges & not_self, _neighbour_values(dist, cfg, INF) + length, INF)
-    k = jnp.argmin(cand, axis=1)
-    has = (jnp.take_along_axis(cand, k[:, None], 1)[:, 0] <= dist + 1e-4) & (dist < INF) \
-        & (jnp.arange(n) != source)
-    pred = jnp.where(has, nbr[jnp.arange(n), k], -1).astype(jnp.int32)
+    best, k = _relax(dist, planes, cfg, skip_self=True)
+    dist, best, k = dist.reshape(n), best.reshape(n), k.reshape(n)
+    has = (best <= dist + 1e-4) & (dist < INF) & (jnp.arange(n) != source)
+    pred = jnp.where(has, nbr[jnp.arange(n), jnp.minimum(k, cfg.n_neighbours - 1)], -1).astype(jnp.int32)
     return dist, pred
 
 
 def distances_from(edges: jax.Array, sources: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Graph distances float32[S, N] from each of ``sources`` int32[S] (no predecessors)."""
-    length = jnp.asarray(lattice.edge_lengths(cfg))
     s = sources.shape[0]
     dist0 = jnp.full((s, cfg.n_nodes), INF).at[jnp.arange(s), sources].set(0.0)
-
-    def relax(carry):
-        dist, _ = carry
-        cand = jnp.where(edges[None], _neighbour_values(dist, cfg, INF) + length, INF).min(-1)
-        new = jnp.minimum(dist, cand)
-        return new, (new < dist - 1e-4).any()
-
-    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
-    return dist
+    dist = _bellman_ford(_edge_planes(edges, cfg), dist0.reshape(s, cfg.lattice_h, cfg.lattice_w), cfg)
+    return dist.reshape(s, cfg.n_nodes)
 
 
 def path_mask(pred: jax.Array, target: jax.Array, cfg: EnvConfig) -> jax.Array:
