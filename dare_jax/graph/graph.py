@@ -45,6 +45,11 @@ def los_table(belief: jax.Array, cells: jax.Array, cfg: EnvConfig) -> jax.Array:
     free = (belief == FREE).reshape(-1)
     hw = free.shape[0]
     node_flat = cells[:, 1] * cfg.map_w + cells[:, 0]
+    # ``cells`` depend only on the start cell, so inside a rollout loop XLA hoists the
+    # gather indices out of the loop and materialises them (~400 k int32 an environment),
+    # and every step then streams them from memory: the whole step ran 1.6x slower in a
+    # scan than called step by step. Tying them to the belief keeps them fused.
+    node_flat, free = jax.lax.optimization_barrier((node_flat, free))
     lengths = seg_ok.sum(-1)
     cols, order = [], []
     for length in np.unique(lengths):  # group neighbour slots by segment length
