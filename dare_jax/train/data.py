@@ -42,18 +42,21 @@ class Prefetcher:
     """Iterate packed batches ``start, start + 1, ...`` built on a daemon thread.
 
     Pack capacity only grows (it starts at the largest of the first batches, rounded up to
-    ``bucket``), so the jitted step compiles for a handful of shapes, not one per batch.
-    Padding rows do not change any result.
+    ``bucket``, or at ``capacity``), so the jitted step compiles for a handful of shapes,
+    not one per batch. Padding rows do not change any result mathematically, but a
+    different capacity changes the order of XLA's float sums (~1e-7 a step, which Adam
+    amplifies in parameters with tiny gradients), so an exact resume restarts from the
+    capacity the run had reached (kept with each checkpoint).
     """
 
     def __init__(self, reader: CorpusReader, batch_size: int, seed: int, start: int, n_dev: int,
-                 bucket: int, depth: int = 3, augment: bool = False):
+                 bucket: int, depth: int = 3, augment: bool = False, capacity: int = 0):
         self.reader, self.n_dev, self.bucket = reader, n_dev, bucket
         self.augment, self.seed, self.index = augment, seed, start
         self._ids = reader.batch_ids(batch_size, epochs=None, shuffle=True, seed=seed)
         for _ in range(start):
             next(self._ids)
-        self.capacity = 0
+        self.capacity = int(capacity)
         self._q: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._work, daemon=True)

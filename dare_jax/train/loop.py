@@ -314,7 +314,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
     if init:
         states = init_from(states, init, mc, cfg)
-    start = 0
+    start, capacity = 0, 0  # capacity: rows of the packs of the last step (see Prefetcher)
     if resume:
         latest = [m.latest_step() for m in mgrs]
         if any(s is not None for s in latest):
@@ -324,6 +324,8 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
             restored = [ckpt.restore(m, abstract) for m in mgrs]
             states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *restored)
             start = int(latest[0])
+            saved = mgrs[0].metrics(start) or {}
+            capacity = int(saved.get("pack_capacity", 0))
     end = tc.steps if stop_at is None else min(stop_at, tc.steps)
     n_params = count_params(run_index(states, 0).params)
 
@@ -358,9 +360,11 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
         v = validate(step)
         for i, m in enumerate(mgrs):
             last_val[i] = float(v[i]) if v is not None else math.nan
-            ckpt.save(m, run_index(states, i), {"val_loss": last_val[i] if v is not None else 0.0})
+            ckpt.save(m, run_index(states, i), {"val_loss": last_val[i] if v is not None else 0.0,
+                                                "pack_capacity": capacity})
 
-    feed = Prefetcher(train_r, tc.batch_size, data_seed, start, n_dev, tc.node_bucket, augment=tc.augment)
+    feed = Prefetcher(train_r, tc.batch_size, data_seed, start, n_dev, tc.node_bucket, augment=tc.augment,
+                      capacity=capacity)
     t0 = time.perf_counter()
     bar = tqdm(total=end, initial=start, desc=f"train {runs[0].out.name}" + (f" (+{len(runs) - 1})" if len(runs) > 1 else ""),
                unit="step", dynamic_ncols=True, disable=not progress)
@@ -370,6 +374,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     try:
         for step in range(start, end):
             packs, actions = next(feed)
+            capacity = int(packs["feats"].shape[-2])
             states, metrics = step_fn(states, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions))
             acc.append(metrics)
             done = step + 1
