@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import jax
@@ -82,14 +83,15 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
 
 
 def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int = 64,
-                   maps: str = "generated:64:0", max_steps: int = 256, seed: int = 0) -> dict:
+                   maps: str = "generated:64:0", max_steps: int = 256, seed: int = 0,
+                   cfg: EnvConfig | None = None) -> dict:
     """Episodes per second per planner at one batch (full episodes, compile excluded),
     beside the cost of the env step alone (Nearest action, graph included)."""
-    from dare_jax.env.rollout import rollout
+    from dare_jax.env.rollout import _rollout
     from dare_jax.evaluation.harness import episode_keys
     from dare_jax.planners import get_planner
 
-    cfg = EnvConfig(max_steps=max_steps)
+    cfg = dataclasses.replace(cfg or EnvConfig(), max_steps=max_steps)
     _, free, start = resolve_maps(maps, cfg, limit=batch)
     free, start = jnp.asarray(_tile(free, batch)), jnp.asarray(_tile(start, batch))
     keys = episode_keys(seed, batch)
@@ -97,17 +99,18 @@ def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int =
     for name in planners:
         planner = get_planner(name, cfg)
         t0 = time.perf_counter()
-        compiled = rollout.lower(planner, keys, free, start, cfg, max_steps).compile()
+        params = planner.params if planner.uses_params else None
+        compiled = _rollout.lower(planner, params, keys, free, start, cfg, max_steps).compile()
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        st, _ = compiled(keys, free, start)
+        st, _ = compiled(params, keys, free, start)
         jax.block_until_ready(st)
         dt = time.perf_counter() - t0
         steps = int(np.asarray(st.steps).sum())
         rows.append({"planner": name, "episodes_per_s": round(batch / dt, 3), "wall_s": round(dt, 2),
                      "env_steps_per_s": round(steps / dt, 1), "mean_steps": round(steps / batch, 1),
                      "success_rate": float(np.asarray(st.done).mean()), "compile_s": round(compile_s, 2)})
-    graph = bench_env(batch_sizes=(batch,), steps=10, maps=maps, seed=seed)["results"][0]
+    graph = bench_env(batch_sizes=(batch,), steps=10, maps=maps, seed=seed, cfg=cfg)["results"][0]
     return {"benchmark": "planners", "device": jax.devices()[0].device_kind, "batch": batch, "maps": maps,
             "max_steps": max_steps, "results": rows,
             "graph_step_only": {"env_steps_per_s": graph["env_steps_per_s"],
