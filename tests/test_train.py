@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -15,6 +16,7 @@ import pytest
 
 from dare_jax.errors import DareError
 from dare_jax.train.loop import RunSpec, train
+from tests.helpers import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {"val_every": 4, "ckpt_every": 4, "log_every": 2, "rollout_every": 0, "val_batches": 1, "batch_size": 4}
@@ -97,6 +99,19 @@ def test_bad_inputs_are_named(tiny_corpus, tmp_path):
         train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=3, overrides=FAST, progress=False, resume=True)
     with pytest.raises(DareError, match="another seed"):
         train("test", [tiny_corpus], [RunSpec(run, 1, 1e-3)], steps=2, overrides=FAST, progress=False, resume=True)
+    # another corpus is refused; the same corpus at another path resumes
+    from dare_jax.data.corpus import CorpusWriter, synthetic_episode
+
+    other = tmp_path / "other"
+    with CorpusWriter(other, TINY, {"producer": "tests", "maps": "generated:4:0"}, 8) as w:
+        for i in range(24):
+            w.add(synthetic_episode(TINY, i, steps=30, seed=100 + i))
+    with pytest.raises(DareError, match="another corpus"):
+        train("test", [other], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False, resume=True)
+    moved = tmp_path / "moved"
+    shutil.copytree(tiny_corpus, moved)
+    assert train("test", [moved], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False,
+                 resume=True)[0]["step"] == 2
     # a damaged checkpoint
     ck = run / "checkpoints" / "2"
     for f in ck.rglob("*"):

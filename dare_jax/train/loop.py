@@ -16,6 +16,7 @@ state as one that never stopped (tested).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -112,6 +113,15 @@ def run_index(states, r: int):
     return jax.tree_util.tree_map(lambda x: x[r], states)
 
 
+def corpus_fingerprint(manifests: list[dict]) -> dict:
+    """What identifies a corpus whatever its path: episode and step counts and a hash of
+    every episode's (index, map, seed, start, steps), in reading order. A resumed run must
+    read the same samples to continue exactly."""
+    eps = [[e.get(k) for k in ("index", "map", "seed", "start", "steps")] for m in manifests for e in m["episodes"]]
+    digest = hashlib.sha256(json.dumps(eps).encode()).hexdigest()[:16]
+    return {"episodes": len(eps), "steps": int(sum(e[4] or 0 for e in eps)), "sha256": digest}
+
+
 def _check_config(run: Path, want: dict) -> None:
     have = json.loads((run / CONFIG_FILE).read_text())
     # fields added to the configs since the run was written take their defaults
@@ -121,7 +131,9 @@ def _check_config(run: Path, want: dict) -> None:
                 have[key] = cls(**have[key]).to_dict() if cls is EnvConfig else cls.from_dict(have[key]).to_dict()
             except (TypeError, DareError, ValueError):
                 pass
-    for key in ("model", "train", "env", "seed", "lr", "init"):
+    for key in ("model", "train", "env", "corpus", "seed", "lr", "init"):
+        if key == "corpus" and "corpus" not in have:  # runs written before the fingerprint existed
+            continue
         if have.get(key) != want.get(key):
             diff = ""
             if isinstance(have.get(key), dict) and isinstance(want.get(key), dict):
@@ -297,7 +309,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     for r in runs:
         r.out.mkdir(parents=True, exist_ok=True)
         want = {"preset": config, "model": mc.to_dict(), "train": tc.to_dict(), "env": cfg.to_dict(),
-                "data": [str(p) for p in data], "seed": r.seed, "lr": r.lr}
+                "data": [str(p) for p in data], "corpus": corpus_fingerprint(manifests), "seed": r.seed, "lr": r.lr}
         if init:
             want["init"] = str(init)
         if (r.out / CONFIG_FILE).is_file():
