@@ -104,6 +104,28 @@ def test_policy_masks_non_edges(stepped):
     np.testing.assert_array_equal(np.asarray(mask2), edges)
 
 
+def test_stacked_batch_equals_graph_by_graph(stepped):
+    """policy_logp / twin_q encode the batch as one flat graph: the same numbers as each
+    graph on its own under vmap."""
+    from dare_jax.rl.networks import TwinQ, twin_q
+
+    mc = RC.model_config()
+    obs = jax.vmap(compact_obs)(stepped.graph)
+    pol, qp = init_networks(mc, CFG, jax.random.key(3), jax.tree_util.tree_map(lambda x: x[0], obs))
+
+    def one(o):
+        g, nbr, mask = net_inputs(o, CFG, False)
+        return PolicyNet(mc).apply({"params": pol}, g, nbr, mask), TwinQ(mc).apply({"params": qp}, g, nbr)
+
+    want_p, (want_q1, want_q2) = jax.vmap(one)(obs)
+    logp, _ = policy_logp(mc, CFG, False, pol, obs)
+    q1, q2 = twin_q(mc, CFG, qp, obs)
+    ok = np.asarray(want_p) > -1e8
+    np.testing.assert_allclose(np.asarray(logp)[ok], np.asarray(want_p)[ok], atol=1e-5)
+    for got, want in ((q1, want_q1), (q2, want_q2)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
+
+
 def test_ariadne_planner_never_has_a_hop_refused(pool, stepped):
     from dare_jax.env.rollout import rollout
     from dare_jax.planners.ariadne import make_ariadne

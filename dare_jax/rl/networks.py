@@ -19,7 +19,7 @@ Networks (ARiADNE's PolicyNet / QNet):
 * Q: ``Dense(1)(concat(s, h[nbr_k]))`` per neighbour k; ``TwinQ`` holds two, each with its
   own encoder.
 
-All modules take one graph; batches ``vmap`` over them.
+All modules take one graph, or a batch stacked into one flat graph (``stacked_inputs``).
 """
 
 from __future__ import annotations
@@ -101,10 +101,12 @@ class Encoder(nn.Module):
 
 
 def _state_and_neighbours(mc: ModelConfig, g: FlatGraph, nbr: jax.Array):
+    """(state features [G, d], neighbour features [G, K, d]) of the G graphs of ``g``;
+    ``nbr [G, K]``: rows of each robot node's lattice neighbours."""
     h, r = Encoder(mc, name="encoder")(g)
-    cur = h[g.robot]  # [1, d]
-    s = nn.Dense(mc.d_model, name="current_embedding")(jnp.concatenate([r, cur], -1))[0]  # [d]
-    return s, h[nbr]  # [d], [K, d]
+    cur = h[g.robot]  # [G, d]
+    s = nn.Dense(mc.d_model, name="current_embedding")(jnp.concatenate([r, cur], -1))
+    return s, h[nbr]
 
 
 class PolicyNet(nn.Module):
@@ -112,12 +114,16 @@ class PolicyNet(nn.Module):
 
     @nn.compact
     def __call__(self, g: FlatGraph, nbr: jax.Array, mask: jax.Array) -> jax.Array:
-        """log-probabilities float32[K] over the robot's neighbours (masked ones ~ -1e9)."""
+        """log-probabilities float32[K] over the robot's neighbours (masked ones ~ -1e9);
+        [G, K] when ``g`` holds G graphs and ``nbr``, ``mask`` are [G, K]."""
+        single = nbr.ndim == 1
+        nbr, mask = (nbr[None], mask[None]) if single else (nbr, mask)
         s, nb = _state_and_neighbours(self.cfg, g, nbr)
         q = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_query")(s)
         k = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_key")(nb)
-        u = POINTER_CLIP * jnp.tanh(k @ q / math.sqrt(self.cfg.d_model))
-        return jax.nn.log_softmax(jnp.where(mask, u, NEG))
+        u = POINTER_CLIP * jnp.tanh(jnp.einsum("gkd,gd->gk", k, q) / math.sqrt(self.cfg.d_model))
+        out = jax.nn.log_softmax(jnp.where(mask, u, NEG), axis=-1)
+        return out[0] if single else out
 
 
 class QNet(nn.Module):
@@ -125,10 +131,12 @@ class QNet(nn.Module):
 
     @nn.compact
     def __call__(self, g: FlatGraph, nbr: jax.Array) -> jax.Array:
-        """Q value float32[K] of hopping to each of the robot's neighbours."""
-        s, nb = _state_and_neighbours(self.cfg, g, nbr)
-        x = jnp.concatenate([jnp.broadcast_to(s, nb.shape), nb], -1)
-        return nn.Dense(1, name="q_values")(x)[:, 0]
+        """Q value float32[K] of hopping to each of the robot's neighbours ([G, K] for G graphs)."""
+        single = nbr.ndim == 1
+        s, nb = _state_and_neighbours(self.cfg, g, nbr[None] if single else nbr)
+        x = jnp.concatenate([jnp.broadcast_to(s[:, None], nb.shape), nb], -1)
+        out = nn.Dense(1, name="q_values")(x)[..., 0]
+        return out[0] if single else out
 
 
 class TwinQ(nn.Module):
@@ -141,22 +149,34 @@ class TwinQ(nn.Module):
 
 # ---- batched application ------------------------------------------------------------------------
 
+def stacked_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool):
+    """(FlatGraph of all B graphs, neighbour rows int32[B, K], action masks bool[B, K]) of a
+    batch of compact graphs: their lattice graphs one after another in one flat graph.
+
+    The same function as applying the networks graph by graph under ``vmap`` (tested), but
+    ``vmap`` turns the encoder's gathers and segment sums into batched ones, which XLA's
+    CPU backend runs much slower (see ``train.step.vmap_runs``)."""
+    gs, nbr, mask = jax.vmap(lambda o: net_inputs(o, cfg, allow_stay))(obs)
+    b, c = gs.feats.shape[:2]
+    off = (jnp.arange(b, dtype=jnp.int32) * c)[:, None]
+    flat = FlatGraph(feats=gs.feats.reshape(b * c, -1),
+                     nbr=jnp.where(gs.nbr >= c, b * c, gs.nbr + off[:, :, None]).reshape(b * c, -1),
+                     edge=gs.edge.reshape(b * c, -1), graph=jnp.repeat(jnp.arange(b, dtype=jnp.int32), c),
+                     valid=gs.valid.reshape(b * c), robot=(gs.robot[:, 0] + off[:, 0]).astype(jnp.int32),
+                     band=gs.band.reshape(b * c, -1))
+    return flat, nbr + off, mask
+
+
 def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict):
     """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...]."""
-    def one(o):
-        g, nbr, mask = net_inputs(o, cfg, allow_stay)
-        return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
-
-    return jax.vmap(one)(obs)
+    g, nbr, mask = stacked_inputs(obs, cfg, allow_stay)
+    return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
 
 
 def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict):
     """(Q1, Q2) [B, K] of a batch of compact graphs."""
-    def one(o):
-        g, nbr, _ = net_inputs(o, cfg, True)
-        return TwinQ(mc).apply({"params": params}, g, nbr)
-
-    return jax.vmap(one)(obs)
+    g, nbr, _ = stacked_inputs(obs, cfg, True)
+    return TwinQ(mc).apply({"params": params}, g, nbr)
 
 
 def init_networks(mc: ModelConfig, cfg: EnvConfig, key: jax.Array, obs: dict) -> tuple[dict, dict]:
