@@ -87,7 +87,7 @@ def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int =
                    cfg: EnvConfig | None = None) -> dict:
     """Episodes per second per planner at one batch (full episodes, compile excluded),
     beside the cost of the env step alone (Nearest action, graph included)."""
-    from dare_jax.env.rollout import _rollout
+    from dare_jax.env.rollout import compile_rollout
     from dare_jax.evaluation.harness import episode_keys
     from dare_jax.planners import get_planner
 
@@ -99,11 +99,10 @@ def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int =
     for name in planners:
         planner = get_planner(name, cfg)
         t0 = time.perf_counter()
-        params = planner.params if planner.uses_params else None
-        compiled = _rollout.lower(planner, params, keys, free, start, cfg, max_steps).compile()
+        compiled = compile_rollout(planner, keys, free, start, cfg, max_steps)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        st, _ = compiled(params, keys, free, start)
+        st, _ = compiled(keys, free, start)
         jax.block_until_ready(st)
         dt = time.perf_counter() - t0
         steps = int(np.asarray(st.steps).sum())

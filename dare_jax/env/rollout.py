@@ -58,12 +58,24 @@ def rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array
     ``record_graph`` (implies ``record``) also keeps each step's graph for demonstrations.
     A learned planner's ``params`` travel as a traced argument (see ``planners.base``).
     """
+    return _rollout(planner, _params(planner), keys, free, start, cfg, n_steps, record, record_graph)
+
+
+def _params(planner: Planner):
     if planner.uses_params and planner.params is None:
         from dare_jax.errors import DareError
 
         raise DareError(f"planner {planner.name!r} has no weights loaded")
-    return _rollout(planner, planner.params if planner.uses_params else None, keys, free, start, cfg, n_steps,
-                    record, record_graph)
+    return planner.params if planner.uses_params else None
+
+
+def compile_rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: jax.Array, cfg: EnvConfig,
+                    n_steps: int):
+    """``rollout`` compiled ahead of time for these shapes (benchmarks time compile and run
+    apart): returns ``run(keys, free, start) -> (final EnvState batch, None)``."""
+    params = _params(planner)
+    compiled = _rollout.lower(planner, params, keys, free, start, cfg, n_steps).compile()
+    return lambda k, f, s: compiled(params, k, f, s)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))

@@ -155,7 +155,7 @@ def stacked_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool):
 
     The same function as applying the networks graph by graph under ``vmap`` (tested), but
     ``vmap`` turns the encoder's gathers and segment sums into batched ones, which XLA's
-    CPU backend runs much slower (see ``train.step.vmap_runs``)."""
+    CPU backend runs much slower (see ``train.step.vmap_leading``)."""
     gs, nbr, mask = jax.vmap(lambda o: net_inputs(o, cfg, allow_stay))(obs)
     b, c = gs.feats.shape[:2]
     off = (jnp.arange(b, dtype=jnp.int32) * c)[:, None]

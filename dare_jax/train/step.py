@@ -87,13 +87,8 @@ def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: b
     """Mean loss over D packs [D, ...] with actions [D, b, Tp, A]."""
     d, b = actions.shape[:2]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(d * b)).reshape(d, b)
-    if d == 1:
-        # One pack (one device): call it directly. vmap over a size-1 pack axis is the same
-        # function, but it turns the encoder's gathers and segment sums into batched ones
-        # that XLA's CPU backend runs ~1.4x slower (forward and backward).
-        one = jax.tree_util.tree_map(lambda x: x[0], packs)
-        return per_sample_loss(mc, params, one, actions[0], keys[0], train, dtype).mean()
-    losses = jax.vmap(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train, dtype))(packs, actions, keys)
+    losses = vmap_leading(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train, dtype),
+                          (0, 0, 0))(packs, actions, keys)
     return losses.mean()
 
 
@@ -111,11 +106,12 @@ def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs
     return state.replace(step=state.step + 1, params=params, ema=ema, opt_state=opt_state), metrics
 
 
-def vmap_runs(fn, in_axes):
-    """``jax.vmap(fn, in_axes)`` over the leading run axis, except that a single run (the
-    usual case) calls ``fn`` on the squeezed arguments: the same function, but vmap over a
-    size-1 axis batches every matmul, gather and segment sum of the model, which made
-    XLA's CPU train step ~1.35x slower."""
+def vmap_leading(fn, in_axes):
+    """``jax.vmap(fn, in_axes)`` over a leading axis (packs of the devices, runs of a
+    sweep), except that a size-1 axis (one device, one run: the usual case) calls ``fn``
+    on the squeezed arguments. The same function, but vmap over a size-1 axis batches
+    every matmul, gather and segment sum of the model, which XLA's CPU backend ran ~1.35x
+    slower, once for each such axis."""
     batched = jax.vmap(fn, in_axes=in_axes)
 
     def call(*args):
@@ -132,7 +128,7 @@ def vmap_runs(fn, in_axes):
 def make_train_step(mc: ModelConfig, tc: TrainConfig):
     """jit(vmap over runs) of one update: (state[R], packs[D], actions[D, b]) -> (state, metrics[R])."""
     fn = functools.partial(train_step_single, mc, tc)
-    return jax.jit(vmap_runs(fn, (0, None, None)), donate_argnums=(0,))
+    return jax.jit(vmap_leading(fn, (0, None, None)), donate_argnums=(0,))
 
 
 @functools.lru_cache(maxsize=None)
@@ -141,7 +137,7 @@ def make_eval_loss(mc: ModelConfig):
     def fn(params, packs, actions, key):
         return batch_loss(mc, params, packs, actions, key, train=False)
 
-    return jax.jit(vmap_runs(fn, (0, None, None, None)))
+    return jax.jit(vmap_leading(fn, (0, None, None, None)))
 
 
 def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
@@ -162,10 +158,7 @@ def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
         x = ddim_sample(eps_fn, k, a.shape, mc.diffusion_steps, mc.ddim_steps)
         return jnp.mean(decode_hops(x, radius) == decode_hops(a, radius), axis=0)
 
-    keys = jax.random.split(key, d)
-    if d == 1:  # as in batch_loss: no vmap over a single pack
-        return one(jax.tree_util.tree_map(lambda x: x[0], packs), actions[0], keys[0])
-    return jax.vmap(one)(packs, actions, keys).mean(0)
+    return vmap_leading(one, (0, 0, 0))(packs, actions, jax.random.split(key, d)).mean(0)
 
 
 def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
@@ -179,4 +172,4 @@ def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
 @functools.lru_cache(maxsize=None)
 def make_eval_hops(mc: ModelConfig):
     """jit(vmap over runs) of ``hop_accuracy``."""
-    return jax.jit(vmap_runs(functools.partial(hop_accuracy, mc), (0, None, None, None)))
+    return jax.jit(vmap_leading(functools.partial(hop_accuracy, mc), (0, None, None, None)))
