@@ -335,14 +335,15 @@ def export_rl(run: tyro.conf.Positional[Path], out: Path = Path("ariadne.npz"), 
 
 
 def bench_rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, maps: str | None = None,
-             seed: int = 0, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """ARiADNE training throughput: env steps/s of a collect + SAC-update iteration, and of collection alone."""
+             seed: int = 0, pre_iters: int = 10, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """ARiADNE training throughput: env steps/s of a collect + SAC-update iteration (packed nodes and, beside it,
+    the lattice layout), and of collection alone; after ``--pre-iters`` untimed collection iterations."""
     from dare_jax.cli import _setup_jax
 
     _setup_jax()
     from dare_jax.rl.bench import bench_rl as run
 
-    print(json.dumps(run(config, n_envs, iters, maps, seed), indent=None if json_out else 2))
+    print(json.dumps(run(config, n_envs, iters, maps, seed, pre_iters), indent=None if json_out else 2))
 
 
 COMMANDS["train"] = train

@@ -1,5 +1,7 @@
 """The benchmark functions run and report what they claim (tiny worlds; no timing asserted)."""
 
+import pytest
+
 from dare_jax.bench import bench_env, bench_planners
 from tests.helpers import TINY
 
@@ -17,3 +19,14 @@ def test_bench_planners_runs_whole_episodes():
     assert row["planner"] == "nearest" and row["episodes_per_s"] > 0
     assert 0 < row["mean_steps"] <= 6
     assert res["graph_step_only"]["env_steps_per_s"] > 0
+
+
+@pytest.mark.slow  # three compiles of a whole RL iteration: ~2 min on 2 cores
+def test_bench_rl_times_packed_lattice_and_collection():
+    from dare_jax.rl.bench import bench_rl
+
+    res = bench_rl("test", n_envs=(2,), iters=1, pre_iters=2)
+    rows = res["results"]
+    assert [(r["updates"] > 0, r["pack_rows"] > 0) for r in rows] == [(True, True), (True, False), (False, True)]
+    for r in rows:
+        assert r["env_steps_per_s"] > 0 and r["replay_nodes_per_graph"] > 1

@@ -126,6 +126,53 @@ def test_stacked_batch_equals_graph_by_graph(stepped):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
 
 
+def test_packed_batch_equals_lattice_layout(pool):
+    """pack_rows > 0: only the valid nodes become rows (JAX pack, equal to the NumPy ``pack``
+    of DARE's training), with the same policy and Q values on every allowed action; a batch
+    with more nodes than its capacity falls back to the lattice layout, same values again."""
+    from dare_jax.model.graph_batch import pack, pack_lattice_batch
+    from dare_jax.rl.networks import batch_capacity, features, twin_q
+
+    sac, batch = _batch_of_transitions(pool)
+    obs = batch["obs"]
+    mc = RC.model_config()
+    feats = jax.vmap(lambda o: features(o, CFG))(obs)
+    edges = obs["edges"] & obs["valid"][..., None]
+    counts = np.asarray(obs["valid"]).sum(1)
+    cap = batch_capacity(len(counts), int(np.ceil(counts.mean() / 8)) * 8 + 8, CFG)
+    assert counts.sum() <= cap
+    g, nbr_rows, fits = jax.jit(lambda *a: pack_lattice_batch(*a, CFG, cap))(feats, obs["valid"], edges, obs["robot"])
+    want = pack(np.asarray(feats), np.asarray(obs["valid"]), np.asarray(edges), np.asarray(obs["robot"]), CFG,
+                capacity=cap)
+    assert bool(fits)
+    for k, v in want.items():
+        np.testing.assert_array_equal(np.asarray(getattr(g, k)), v, err_msg=k)
+    lat = lattice.neighbour_table(CFG)[0][np.asarray(obs["robot"])]
+    rows = np.asarray(nbr_rows)
+    real = rows < cap
+    assert real.any() and (np.asarray(g.valid)[rows[real]]).all()
+    np.testing.assert_array_equal(np.asarray(g.robot)[:, None].repeat(lat.shape[1], 1)[:, lattice.self_slot(CFG)],
+                                  rows[:, lattice.self_slot(CFG)])
+
+    small = int(np.ceil(counts.mean() / 8)) * 8 + 8  # fits; 1 row per graph does not
+    for rows_per_graph, fit in ((small, True), (1, False)):
+        assert bool(jax.jit(lambda o: pack_lattice_batch(
+            jax.vmap(lambda x: features(x, CFG))(o), o["valid"], o["edges"] & o["valid"][..., None], o["robot"], CFG,
+            batch_capacity(len(counts), rows_per_graph, CFG))[2])(obs)) == fit
+        for allow_stay in (False, True):
+            lp0, m0 = policy_logp(mc, CFG, allow_stay, sac.policy, obs)
+            lp1, m1 = jax.jit(lambda o: policy_logp(mc, CFG, allow_stay, sac.policy, o, rows_per_graph))(obs)
+            np.testing.assert_array_equal(np.asarray(m0), np.asarray(m1))
+            ok = np.asarray(m0)
+            np.testing.assert_allclose(np.asarray(lp1)[ok], np.asarray(lp0)[ok], atol=1e-5)
+            assert (np.asarray(lp1)[~ok] < -1e8).all()
+        q0 = twin_q(mc, CFG, sac.q, obs)
+        q1 = jax.jit(lambda o: twin_q(mc, CFG, sac.q, o, rows_per_graph))(obs)
+        ok = np.asarray(m0)
+        for a, b in zip(q0, q1):
+            np.testing.assert_allclose(np.asarray(b)[ok], np.asarray(a)[ok], atol=1e-5)
+
+
 def test_ariadne_planner_never_has_a_hop_refused(pool, stepped):
     from dare_jax.env.rollout import rollout
     from dare_jax.planners.ariadne import make_ariadne

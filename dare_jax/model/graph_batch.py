@@ -179,6 +179,51 @@ def lattice_graph(node_features: jax.Array, node_mask: jax.Array, edge_mask: jax
                      robot=jnp.reshape(robot, (1,)).astype(jnp.int32), band=band)
 
 
+def pack_lattice_batch(node_features: jax.Array, node_mask: jax.Array, edge_mask: jax.Array, robot: jax.Array,
+                       cfg: EnvConfig, capacity: int):
+    """``pack`` in JAX (traceable): B lattice-layout graphs -> one flat graph of ``capacity``
+    rows holding only their valid nodes, graph by graph in slot order.
+
+    ``node_features [B, N, F]``, ``node_mask [B, N]``, ``edge_mask [B, N, K]``,
+    ``robot int[B]``. Returns ``(FlatGraph, nbr_rows int32[B, K], fits bool)``:
+    ``nbr_rows[b, k]`` is the row of graph b's robot node's lattice neighbour k (``capacity``
+    when that neighbour is not a valid node); ``fits`` is False when the graphs hold more
+    than ``capacity`` nodes, and then the flat graph is truncated and must not be used (the
+    caller falls back to the lattice layout: ``rl.networks`` does so under ``lax.cond``).
+    ``capacity`` must be a multiple of ``band_block(cfg)``.
+    """
+    n, kk = cfg.n_nodes, cfg.n_neighbours
+    block = band_block(cfg)
+    if capacity % block:
+        raise DareError(f"pack_lattice_batch: capacity {capacity} is not a multiple of the attention block {block}")
+    b = node_mask.shape[0]
+    flat_valid = node_mask.reshape(b * n)
+    total = flat_valid.sum()
+    rank = jnp.cumsum(flat_valid.astype(jnp.int32)) - 1
+    row_of = jnp.where(flat_valid & (rank < capacity), rank, capacity).astype(jnp.int32)  # [B*N]
+    (src,) = jnp.nonzero(flat_valid, size=capacity, fill_value=b * n)  # source slot of each row
+    src = src.astype(jnp.int32)
+    valid = src < b * n
+    g_of, s_of = jnp.minimum(src, b * n - 1) // n, jnp.minimum(src, b * n - 1) % n
+    lat = jnp.asarray(_lattice_nbr(cfg), jnp.int32)  # [N, K], -1 off the lattice
+    nb_slot = lat[s_of]  # [C, K]
+    nb_row = jnp.where((nb_slot >= 0) & valid[:, None], row_of[g_of[:, None] * n + jnp.maximum(nb_slot, 0)],
+                       capacity).astype(jnp.int32)
+    feats = jnp.where(valid[:, None], node_features.reshape(b * n, -1)[jnp.minimum(src, b * n - 1)], 0.0)
+    edge = edge_mask.reshape(b * n, kk)[jnp.minimum(src, b * n - 1)] & valid[:, None] & (nb_row < capacity)
+    rows = jnp.arange(capacity, dtype=jnp.int32)
+    pos = nb_row - ((rows // block) * block - block)[:, None]
+    band = jnp.zeros((capacity, 3 * block), bool).at[rows[:, None], jnp.where(edge, pos, 3 * block)].set(
+        True, mode="drop")
+    rob = row_of[jnp.arange(b, dtype=jnp.int32) * n + robot.astype(jnp.int32)]
+    nbr_slot = lat[robot.astype(jnp.int32)]  # [B, K]
+    nbr_rows = jnp.where(nbr_slot >= 0, row_of[jnp.arange(b, dtype=jnp.int32)[:, None] * n + jnp.maximum(nbr_slot, 0)],
+                         capacity).astype(jnp.int32)
+    g = FlatGraph(feats=feats.astype(jnp.float32), nbr=nb_row, edge=edge, graph=jnp.where(valid, g_of, 0),
+                  valid=valid, robot=rob.astype(jnp.int32), band=band)
+    return g, nbr_rows, total <= capacity
+
+
 def check_symmetric(nbr: np.ndarray) -> bool:
     """True when ``nbr[nbr[m, j], K-1-j] == m`` for every real neighbour (see module doc)."""
     nbr = np.asarray(nbr)

@@ -52,6 +52,10 @@ class RLConfig(JsonConfig):
     updates: int = 1
     warmup: int = 2000
     allow_stay: bool = False  # the self edge as an action (a zero-length hop; only when no other edge)
+    # speed only (same function): the networks see a batch's valid nodes packed into
+    # batch x pack_rows rows, not every lattice slot; a batch with more nodes falls back to
+    # the lattice layout (rl.networks._apply); 0 = always the lattice layout
+    pack_rows: int = 192
     # reward (see the module docstring)
     hop_scale_m: float = 16.0
     frontier_scale: float = 50.0
@@ -70,6 +74,8 @@ class RLConfig(JsonConfig):
                      "n_envs", "collect_steps", "map_cells", "max_steps", "max_frontiers", "log_every", "ckpt_every"):
             if getattr(self, name) <= 0:
                 raise DareError(f"RLConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.pack_rows < 0:
+            raise DareError(f"RLConfig.pack_rows must be >= 0 (0 = lattice layout), got {self.pack_rows}")
         if self.d_model % self.enc_heads:
             raise DareError(f"RLConfig.d_model {self.d_model} must be divisible by enc_heads {self.enc_heads}")
         if self.lr <= 0 or self.alpha_lr <= 0:
@@ -111,7 +117,7 @@ PRESETS: dict[str, RLConfig] = {
     # tiny, for the test suite: a 40 m world, seconds
     "test": RLConfig(d_model=16, enc_layers=1, enc_heads=2, enc_ffn=32, lr=1e-3, alpha_lr=1e-2, batch_size=8,
                      replay_size=64, target_every=4, n_envs=2, collect_steps=2, updates=1, warmup=4,
-                     map_cells=100, max_steps=24, max_frontiers=96, maps="generated:4:0", log_every=2,
+                     map_cells=100, max_steps=24, max_frontiers=96, maps="generated:4:0", log_every=2, pack_rows=32,
                      ckpt_every=2),
 }
 

@@ -164,6 +164,17 @@ def _resolve_config(config: str, overrides: dict | None) -> RLConfig:
     return rc
 
 
+SPEED_FIELDS = ("pack_rows",)  # RL config fields that change speed, not the function
+
+
+def _identity(key: str, value):
+    """What must match for ``--resume``: the RL config without its speed-only fields (a
+    run started before such a field existed resumes with the requested value)."""
+    if key == "rl" and isinstance(value, dict):
+        return {k: v for k, v in value.items() if k not in SPEED_FIELDS}
+    return value
+
+
 def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None = None, resume: bool = False,
              stop_at: int | None = None, overrides: dict | None = None, progress: bool = True) -> dict:
     """Train ARiADNE for ``steps`` iterations (``stop_at``: end this session at that iteration)."""
@@ -181,7 +192,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
     if f.is_file():
         have = json.loads(f.read_text())
         for key in ("kind", "rl", "env", "maps", "seed"):
-            if have.get(key) != want[key]:
+            if _identity(key, have.get(key)) != _identity(key, want[key]):
                 raise DareError(f"{out} holds a run with another {key} ({have.get(key)} vs {want[key]}); "
                                 f"choose another RUN folder")
         if not resume:

@@ -36,7 +36,7 @@ from dare_jax.graph import lattice
 from dare_jax.graph.observation import POS_SCALE_M, UTILITY_SCALE
 from dare_jax.model.config import ModelConfig
 from dare_jax.model.encoder import FFN, EncoderLayer
-from dare_jax.model.graph_batch import FlatGraph, lattice_graph
+from dare_jax.model.graph_batch import FlatGraph, band_block, capacity_for, lattice_graph, pack_lattice_batch
 from dare_jax.model.layers import NEG, RobotAttention, band_bias
 
 POINTER_CLIP = 10.0  # ARiADNE's pointer: logits = 10 * tanh(u)
@@ -106,7 +106,7 @@ def _state_and_neighbours(mc: ModelConfig, g: FlatGraph, nbr: jax.Array):
     h, r = Encoder(mc, name="encoder")(g)
     cur = h[g.robot]  # [G, d]
     s = nn.Dense(mc.d_model, name="current_embedding")(jnp.concatenate([r, cur], -1))
-    return s, h[nbr]
+    return s, jnp.take(h, nbr, axis=0, mode="clip")  # rows past the end: masked actions
 
 
 class PolicyNet(nn.Module):
@@ -167,16 +167,54 @@ def stacked_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool):
     return flat, nbr + off, mask
 
 
-def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict):
-    """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...]."""
-    g, nbr, mask = stacked_inputs(obs, cfg, allow_stay)
-    return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+def batch_capacity(b: int, rows_per_graph: int, cfg: EnvConfig) -> int:
+    """Rows of a packed batch of ``b`` graphs at ``rows_per_graph`` on average (a multiple of
+    the attention block)."""
+    return capacity_for(b * rows_per_graph, band_block(cfg))
 
 
-def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict):
-    """(Q1, Q2) [B, K] of a batch of compact graphs."""
-    g, nbr, _ = stacked_inputs(obs, cfg, True)
-    return TwinQ(mc).apply({"params": params}, g, nbr)
+def packed_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool, capacity: int):
+    """``stacked_inputs`` with only the valid nodes as rows (``graph_batch.pack_lattice_batch``):
+    (FlatGraph, neighbour rows [B, K], action masks [B, K], fits). The networks give the same
+    values on every action the mask allows (tested); the rows of the lattice layout that are
+    not nodes (~5 of every 6 on DARE maps mid-episode) cost nothing."""
+    feats = jax.vmap(lambda o: features(o, cfg))(obs)
+    edges = obs["edges"] & obs["valid"][..., None]
+    mask = jax.vmap(lambda o: action_mask(o, cfg, allow_stay))(obs)
+    g, nbr, fits = pack_lattice_batch(feats, obs["valid"], edges, obs["robot"], cfg, capacity)
+    return g, nbr, mask, fits
+
+
+def _apply(fn, obs: dict, cfg: EnvConfig, allow_stay: bool, rows_per_graph: int):
+    """``fn(g, nbr, mask)`` on the packed batch when ``rows_per_graph`` > 0 and the batch fits
+    its capacity, else (or when 0) on the lattice layout; one ``lax.cond`` on the whole batch."""
+    def lattice(obs):
+        g, nbr, mask = stacked_inputs(obs, cfg, allow_stay)
+        return fn(g, nbr, mask)
+
+    if rows_per_graph <= 0:
+        return lattice(obs)
+    b = obs["robot"].shape[0]
+    g, nbr, mask, fits = packed_inputs(obs, cfg, allow_stay, batch_capacity(b, rows_per_graph, cfg))
+    return jax.lax.cond(fits, lambda o: fn(g, nbr, mask), lattice, obs)
+
+
+def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict, rows_per_graph: int = 0):
+    """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...].
+    ``rows_per_graph`` > 0 packs the batch's valid nodes (see ``_apply``)."""
+    def fn(g, nbr, mask):
+        return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+
+    return _apply(fn, obs, cfg, allow_stay, rows_per_graph)
+
+
+def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict, rows_per_graph: int = 0):
+    """(Q1, Q2) [B, K] of a batch of compact graphs (values of actions off the mask are
+    arbitrary: every consumer masks them)."""
+    def fn(g, nbr, mask):
+        return TwinQ(mc).apply({"params": params}, g, nbr)
+
+    return _apply(fn, obs, cfg, True, rows_per_graph)
 
 
 def init_networks(mc: ModelConfig, cfg: EnvConfig, key: jax.Array, obs: dict) -> tuple[dict, dict]:

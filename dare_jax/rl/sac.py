@@ -72,15 +72,16 @@ def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
     target_entropy = rc.target_entropy(cfg)
 
     # critic target (no gradient)
-    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"])
+    rows = rc.pack_rows
+    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"], rows)
     next_p = jnp.where(next_mask, jnp.exp(next_logp), 0.0)
-    tq1, tq2 = twin_q(mc, cfg, st.q_target, batch["next_obs"])
+    tq1, tq2 = twin_q(mc, cfg, st.q_target, batch["next_obs"], rows)
     soft = jnp.where(next_mask, jnp.minimum(tq1, tq2) - alpha * next_logp, 0.0)
     value = (next_p * soft).sum(-1)
     y = jax.lax.stop_gradient(batch["reward"] + rc.gamma * (1.0 - batch["done"].astype(jnp.float32)) * value)
 
     def q_loss_fn(qp):
-        q1, q2 = twin_q(mc, cfg, qp, batch["obs"])
+        q1, q2 = twin_q(mc, cfg, qp, batch["obs"], rows)
         a = batch["action"]
         return jnp.mean((_pick(q1, a) - y) ** 2) + jnp.mean((_pick(q2, a) - y) ** 2), (q1, q2)
 
@@ -88,7 +89,7 @@ def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
     qmin = jax.lax.stop_gradient(jnp.minimum(q1, q2))
 
     def pi_loss_fn(pp):
-        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"])
+        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"], rows)
         p = jnp.where(mask, jnp.exp(logp), 0.0)
         loss = (p * jnp.where(mask, alpha * logp - qmin, 0.0)).sum(-1).mean()
         entropy = -(p * jnp.where(mask, logp, 0.0)).sum(-1)
