@@ -14,11 +14,11 @@ from dare_jax.errors import DareError
 def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", out: Path = Path("outputs/eval"),
              limit: int | None = None, max_steps: int = 128, seed: int = 0, batch: int = 64,
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
-             max_frontiers: int | None = None, sensor_footprint: int = 3, weights: str | None = None,
+             max_frontiers: int | None = None, sensor_footprint: int = 1, weights: str | None = None,
              sampler: str = "ddim", ddim_steps: int | None = None, votes: int | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
-    ``--sensor-footprint 3`` is the authors' lidar (3 x 3 patch per ray cell), 1 SPEC.md's text.
+    ``--sensor-footprint 1`` (default) is SPEC.md's lidar and the authors' last sensor.py; 3 their earlier one (a 3 x 3 patch per ray cell).
     ``--weights`` (an exported .npz or a training RUN folder) is what planner ``dare`` runs,
     with ``--sampler ddim|ddpm``, ``--ddim-steps`` and ``--votes V`` (execute the hop most
     of V sampled plans choose; not in the paper; default: what the weight file says, see

@@ -26,8 +26,10 @@ class EnvConfig:
     max_steps: int = 128  # episode step cap
     max_frontiers: int = 192  # padding of the down-sampled frontier list (max seen on 64 DARE maps: 106)
     neighbour_radius: int = 2  # lattice neighbours per axis (2 -> 5 x 5 block)
-    sensor_footprint: int = 3  # 3: the authors' sensor.py (default); 1: SPEC.md's text
-    #   (3: a ray reveals the 3 x 3 patch around each of its cells; 1: only its cells)
+    sensor_footprint: int = 1  # 1: SPEC.md's text and the authors' last sensor.py (default);
+    #   3: their earlier sensor.py ("3x3 aoe sensor", a ray reveals the 3 x 3 patch around
+    #   each of its cells). With 1 every planner lands within 3% of the paper's Table I
+    #   (NBVP aside); with 3 all travel 10-20% less (README, "Fidelity")
 
     def __post_init__(self):
         for name in ("map_h", "map_w", "n_rays", "max_steps", "max_frontiers"):

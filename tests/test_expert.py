@@ -36,14 +36,19 @@ def test_floyd_warshall_matches_bellman_ford():
 
 
 def test_expert_beats_nearest_on_tiny_maps():
+    """With the single-cell lidar (SPEC's text, the authors' last sensor.py); with the 3 x 3
+    footprint these 40 m worlds are seen almost at once and the margin is within noise."""
+    import dataclasses
+
+    cfg = dataclasses.replace(TINY, sensor_footprint=1)
     free, start = tiny_maps(4)
     keys = episode_keys(0, 4)
     res = {}
     for name in ("optimal", "nearest"):
-        st, tr = rollout(get_planner(name, TINY), keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+        st, tr = rollout(get_planner(name, cfg), keys, jnp.asarray(free), jnp.asarray(start), cfg, cfg.max_steps, True)
         assert bool(st.done.all()) and int(st.refused.sum()) == 0, name
         res[name] = np.asarray(st.distance)
-    assert res["optimal"].mean() < res["nearest"].mean()
+    assert res["optimal"].mean() < 0.85 * res["nearest"].mean()
 
 
 def test_demos_generate_resume_and_read(tmp_path):
@@ -128,3 +133,35 @@ def test_demos_takeover_keeps_only_the_expert_steps(tmp_path):
         ep = reader.read_episode(e["index"])
         assert int(ep["steps"]) == int(st.steps[j]) - sw[j]
         assert ep["robot"][0] == node[sw[j] - 1, j]
+
+
+def test_ground_truth_frontiers_follow_the_authors_rule():
+    """Frontier cells: free with 2..7 non-free 8-neighbours inside the map; a cell stops
+    being a target when the belief has it free or has seen all but one of those walls."""
+    from dare_jax.env.types import FREE, OCCUPIED, UNKNOWN
+    from dare_jax.planners.expert import ground_truth_frontiers, live_frontiers
+
+    free = np.ones((8, 8), bool)
+    free[0, :] = False  # a straight wall along the top row
+    free[5, 5] = False  # a single pillar: each cell around it touches 1 wall cell only
+    cells, mask, over, nb, wall = jax.jit(lambda f: ground_truth_frontiers(f, 64))(jnp.asarray(free))
+    got = {tuple(c) for c in np.asarray(cells)[np.asarray(mask)]}
+    n_walls = {(x, y): sum(not free[y + dy, x + dx] for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+                           if (dx, dy) != (0, 0) and 0 <= x + dx < 8 and 0 <= y + dy < 8)
+               for y in range(8) for x in range(8) if free[y, x]}
+    assert got == {c for c, n in n_walls.items() if 2 <= n <= 7}
+    assert (1, 1) in got and (4, 4) not in got and (5, 4) not in got and not bool(over)  # a 1-cell pillar: no frontier
+
+    class P:  # the fields live_frontiers reads
+        f_cells, f_mask, nb_cells, nb_wall = cells, mask, nb, wall
+
+    belief = np.full((8, 8), UNKNOWN, np.int8)
+    live = np.asarray(live_frontiers(P, jnp.asarray(belief)))
+    assert live.sum() == mask.sum()  # nothing seen: every frontier cell is a target
+    idx = {tuple(c): i for i, c in enumerate(np.asarray(cells)) if mask[i]}
+    belief[0, 2:5] = OCCUPIED  # the walls above (3, 1) seen, but not the cell itself
+    live = np.asarray(live_frontiers(P, jnp.asarray(belief)))
+    assert not live[idx[(3, 1)]]  # no unseen wall left next to it
+    assert live[idx[(1, 1)]]  # its walls (0..2, 0) are mostly unseen
+    belief[1, 1] = FREE
+    assert not np.asarray(live_frontiers(P, jnp.asarray(belief)))[idx[(1, 1)]]  # seen free

@@ -1,21 +1,30 @@
 """The ground-truth demonstration planner: the paper's "Optimal" (Algorithm 1).
 
-It sees the ground truth. Once per map (``prepare``): the lattice graph on the
-ground-truth free space and its all-pairs shortest path lengths (Floyd-Warshall in JAX);
-the ground-truth frontiers, i.e. free cells next to a wall (0.4 m cells, not
-down-sampled); and which of them each node observes (within the utility range with line
-of sight on the ground truth, the same stencil kernel as the belief utility).
+It sees the ground truth, and follows the authors' ``GroundTruthPlanner`` (marmotlab/DARE,
+``classes/planner/ground_truth_planner.py``). Once per map (``prepare``): the lattice graph
+on the ground-truth free space and its all-pairs shortest path lengths (Floyd-Warshall in
+JAX); the ground-truth frontier cells, i.e. free cells (0.4 m, not down-sampled) with 2 to
+7 non-free cells among their 8 neighbours (the map outside counts as free, SPEC's frontier
+rule on the ground truth with every non-free cell unknown); and which of them each node
+observes (within the utility range with line of sight on the ground truth, the same
+stencil kernel as the belief utility).
 
-Each step: frontier cells the belief has seen free are done, and so are cells that a
-node the robot already visited observes (standing there again cannot reveal them; this
-keeps the planner from returning to a pose forever). ``tries`` probabilistic greedy set
-covers (sample a node with probability proportional to the frontier cells it still
-covers, remove those, repeat) run vectorised; each chosen set gets the shortest open
-tour from the robot (JAX nearest neighbour + 2-opt + or-opt on the all-pairs
-distances); the shortest tour wins and the robot takes one hop along the shortest path
-to its first viewpoint. When the remaining frontier set did not change since the last
-step, the last viewpoints are reused (no new set cover). If no ground-truth frontier is
-left but the belief still shows utility, it goes to the nearest node with utility.
+Each step (the authors' ``update_ground_truth_graph`` and ``plan_coverage_paths``):
+
+* walls the belief has seen are merged in: a frontier cell stays a target while it is not
+  free in the belief and at least 2 of its non-free neighbours are not yet seen occupied;
+* a node's targets are the live ground-truth cells it observes plus the belief's frontier
+  points its belief node observes (so the robot is also led to what ends the episode);
+  a node with at most 1 target (SPEC's utility rule), and every node the robot has stood
+  on, drops out for the rest of the episode;
+* ``tries`` probabilistic greedy set covers (sample a node with probability proportional to
+  the targets it still covers, remove those, drop nodes left with at most 1, repeat) run
+  vectorised; each chosen set gets the shortest open tour from the robot (JAX nearest
+  neighbour + 2-opt + or-opt on the all-pairs distances); the shortest tour wins and the
+  robot takes one hop along the shortest path to its first viewpoint. When the targets did
+  not change since the last step, the last viewpoints are reused (no new set cover), and
+  the robot keeps heading for its last target while it still covers something. With no
+  viewpoint left but utility in the belief, it goes to the nearest node with utility.
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ class MapPrep:
     apsp: jax.Array  # float32[N, N] all-pairs shortest path lengths (metres), INF unreachable
     f_cells: jax.Array  # int32[F, 2] ground-truth frontier cells
     f_mask: jax.Array  # bool[F]
+    nb_cells: jax.Array  # int32[F, 8, 2] their 8 neighbour cells (clipped to the map)
+    nb_wall: jax.Array  # bool[F, 8] neighbour inside the map and not free in the ground truth
     obs_node: jax.Array  # int32[F, P] observer slots per frontier cell (stencil)
     obs_sees: jax.Array  # bool[F, P]
     cover_bits: jax.Array  # uint32[N, F / 32] node n observes frontier cell f (bit f)
@@ -52,7 +63,9 @@ class MapPrep:
 class ExpertState:
     key: jax.Array
     prep: MapPrep
-    last_unseen: jax.Array  # bool[F] remaining frontier set at the last set cover
+    out: jax.Array  # bool[N] nodes dropped for the episode (stood on, or at most 1 target once)
+    last_live: jax.Array  # bool[F] live ground-truth frontier cells at the last set cover
+    last_points: jax.Array  # int32[Fb, 2] belief frontier points then (padding rows -1)
     last_chosen: jax.Array  # bool[N] viewpoints chosen then
     last_target: jax.Array  # int32 viewpoint the robot was heading for (-1 none)
 
@@ -72,21 +85,44 @@ def floyd_warshall(edges: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Ar
     return jax.lax.fori_loop(0, n, body, d)
 
 
+NEIGHBOURS_8 = tuple((dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dx, dy) != (0, 0))
+
+
 def ground_truth_frontiers(free_gt: jax.Array, max_cells: int):
-    """Free cells with an occupied 8-neighbour (inside the map), padded."""
+    """Free cells with 2 to 7 non-free 8-neighbours inside the map (outside counts as free,
+    as the authors' ``get_frontier_in_map`` pads), padded: (cells int32[F, 2], mask,
+    overflow, neighbour cells int32[F, 8, 2], neighbour is a wall bool[F, 8])."""
     occ = jnp.pad(~free_gt, 1, constant_values=False)
     h, w = free_gt.shape
-    near = jnp.zeros_like(free_gt)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if (dx, dy) != (0, 0):
-                near = near | occ[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-    front = free_gt & near
+    n_walls = sum(occ[1 + dy:1 + dy + h, 1 + dx:1 + dx + w].astype(jnp.int32) for dx, dy in NEIGHBOURS_8)
+    front = free_gt & (n_walls >= 2) & (n_walls <= 7)
     count = front.sum()
     (flat,) = jnp.nonzero(front.reshape(-1), size=max_cells, fill_value=0)
     mask = jnp.arange(max_cells) < count
-    cells = jnp.stack([flat % w, flat // w], -1).astype(jnp.int32)
-    return jnp.where(mask[:, None], cells, 0), mask, count > max_cells
+    cells = jnp.where(mask[:, None], jnp.stack([flat % w, flat // w], -1).astype(jnp.int32), 0)
+    off = jnp.asarray(NEIGHBOURS_8, jnp.int32)  # [8, 2] (dx, dy)
+    nb = cells[:, None, :] + off[None]
+    inside = (nb[..., 0] >= 0) & (nb[..., 0] < w) & (nb[..., 1] >= 0) & (nb[..., 1] < h)
+    nb = jnp.stack([jnp.clip(nb[..., 0], 0, w - 1), jnp.clip(nb[..., 1], 0, h - 1)], -1)
+    wall = inside & ~free_gt[nb[..., 1], nb[..., 0]] & mask[:, None]
+    return cells, mask, count > max_cells, nb, wall
+
+
+def live_frontiers(prep: "MapPrep", belief: jax.Array) -> jax.Array:
+    """bool[F]: ground-truth frontier cells still to observe: not free in the belief, and at
+    least 2 of their non-free neighbours not yet seen occupied (the authors write the
+    belief's walls into their ground-truth map and recompute the frontiers)."""
+    seen_free = belief[prep.f_cells[:, 1], prep.f_cells[:, 0]] == FREE
+    unknown_walls = prep.nb_wall & (belief[prep.nb_cells[..., 1], prep.nb_cells[..., 0]] != OCCUPIED)
+    return prep.f_mask & ~seen_free & (unknown_walls.sum(-1) >= 2)
+
+
+def dense_cover(node: jax.Array, sees: jax.Array, n_nodes: int, width: int) -> jax.Array:
+    """bool[N, width]: node n observes point f, from the stencil pairs ``node, sees [F, P]``."""
+    f, p = node.shape
+    fid = jnp.broadcast_to(jnp.arange(f)[:, None], (f, p))
+    dense = jnp.zeros((n_nodes, width), jnp.bool_)
+    return dense.at[node.reshape(-1), fid.reshape(-1)].max(sees.reshape(-1))
 
 
 def prepare(free_gt: jax.Array, start: jax.Array, cfg: EnvConfig, max_cells: int = 4096) -> MapPrep:
@@ -96,15 +132,13 @@ def prepare(free_gt: jax.Array, start: jax.Array, cfg: EnvConfig, max_cells: int
     valid = inb & free_gt[jnp.clip(cells[:, 1], 0, h - 1), jnp.clip(cells[:, 0], 0, w - 1)]
     edges = edge_table(gt_belief, cells, valid, cfg)
     apsp = floyd_warshall(edges, valid, cfg)
-    f_cells, f_mask, f_over = ground_truth_frontiers(free_gt, max_cells)
+    f_cells, f_mask, f_over, nb_cells, nb_wall = ground_truth_frontiers(free_gt, max_cells)
     fr = Frontiers(cells=f_cells, mask=f_mask, count=f_mask.sum().astype(jnp.int32), overflow=f_over)
     obs_node, obs_sees = observations(gt_belief, fr, start, valid, cfg)
-    f, p = obs_node.shape
-    dense = jnp.zeros((cfg.n_nodes, f), jnp.bool_)
-    fid = jnp.broadcast_to(jnp.arange(f)[:, None], (f, p))
-    dense = dense.at[obs_node.reshape(-1), fid.reshape(-1)].max(obs_sees.reshape(-1))
-    return MapPrep(valid=valid, edges=edges, apsp=apsp, f_cells=f_cells, f_mask=f_mask, obs_node=obs_node,
-                   obs_sees=obs_sees, cover_bits=pack_bits(dense), overflow=f_over)
+    dense = dense_cover(obs_node, obs_sees, cfg.n_nodes, obs_node.shape[0])
+    return MapPrep(valid=valid, edges=edges, apsp=apsp, f_cells=f_cells, f_mask=f_mask, nb_cells=nb_cells,
+                   nb_wall=nb_wall, obs_node=obs_node, obs_sees=obs_sees, cover_bits=pack_bits(dense),
+                   overflow=f_over)
 
 
 def pack_bits(x: jax.Array) -> jax.Array:
@@ -115,24 +149,25 @@ def pack_bits(x: jax.Array) -> jax.Array:
 
 
 def bitset_cover(key: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, candidate: jax.Array,
-                 max_viewpoints: int) -> jax.Array:
+                 max_viewpoints: int, min_gain: int = 1) -> jax.Array:
     """One probabilistic greedy set cover on bitsets -> chosen bool[N].
 
-    ``cover_bits`` uint32[N, W], ``uncovered`` uint32[W] (cells still to cover). Each
+    ``cover_bits`` uint32[N, W], ``uncovered`` uint32[W] (targets still to cover). Each
     pick samples a node with probability proportional to the popcount of what it still
-    covers; stops when nothing coverable is left.
+    covers, among the nodes that still cover at least ``min_gain`` targets (the authors
+    drop a node left with at most 1: ``min_gain = 2``); stops when none is left.
     """
     n = cover_bits.shape[0]
     bits = jnp.where(candidate[:, None], cover_bits, jnp.uint32(0))
 
     def cond(c):
         i, _, left, rem = c
-        return (i < max_viewpoints) & (rem.sum() > 0)
+        return (i < max_viewpoints) & (rem.max() >= min_gain)
 
     def body(c):
         i, chosen, left, rem = c
         k = jax.random.categorical(jax.random.fold_in(key, i),
-                                   jnp.where(rem > 0, jnp.log(rem.astype(jnp.float32)), -jnp.inf))
+                                   jnp.where(rem >= min_gain, jnp.log(rem.astype(jnp.float32)), -jnp.inf))
         left = left & ~bits[k]
         rem = jax.lax.population_count(bits & left[None, :]).sum(-1)
         return i + 1, chosen.at[k].set(True), left, rem
@@ -140,6 +175,21 @@ def bitset_cover(key: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, ca
     rem0 = jax.lax.population_count(bits & uncovered[None, :]).sum(-1)
     _, chosen, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros(n, jnp.bool_), uncovered, rem0))
     return chosen
+
+
+def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(target bits uint32[N, W], live ground-truth cells bool[F], belief frontier points
+    int32[Fb, 2] with -1 padding): each node's targets this step, the live ground-truth
+    frontier cells it observes then the belief frontier points its belief node observes."""
+    g = state.graph
+    live = live_frontiers(prep, state.belief)
+    gt_bits = prep.cover_bits & pack_bits(live)[None, :]
+    fb = g.frontiers.cells.shape[0]
+    width = 32 * -(-fb // 32)
+    b_node, b_sees = observations(state.belief, g.frontiers, state.start, g.valid, cfg)
+    b_bits = pack_bits(dense_cover(b_node, b_sees, cfg.n_nodes, width))
+    points = jnp.where(g.frontiers.mask[:, None], g.frontiers.cells, -1)
+    return jnp.concatenate([gt_bits, b_bits], -1), live, points
 
 
 def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_iters: int = 128,
@@ -152,24 +202,25 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
 
     def init(key, state):
         prep = prepare(state.free_gt, state.start, cfg, max_cells)
-        f = prep.f_mask.shape[0]
-        return ExpertState(key=key, prep=prep, last_unseen=jnp.zeros(f, jnp.bool_),
+        f, fb = prep.f_mask.shape[0], state.graph.frontiers.cells.shape[0]
+        return ExpertState(key=key, prep=prep, out=jnp.zeros(cfg.n_nodes, jnp.bool_),
+                           last_live=jnp.zeros(f, jnp.bool_), last_points=jnp.full((fb, 2), -1, jnp.int32),
                            last_chosen=jnp.zeros(cfg.n_nodes, jnp.bool_), last_target=jnp.int32(-1))
 
     def act(es: ExpertState, state):
         prep = es.prep
         g = state.graph
-        h, w = state.belief.shape
         key, k_try, k_tour = jax.random.split(es.key, 3)
-        seen_free = state.belief[prep.f_cells[:, 1], prep.f_cells[:, 0]] == FREE
-        by_visited = jnp.any(prep.obs_sees & state.visited[prep.obs_node], axis=1)
-        unseen = prep.f_mask & ~seen_free & ~by_visited
         robot = g.robot
+        bits, live, points = node_targets(prep, state, cfg)
+        count = jax.lax.population_count(bits).sum(-1)
+        out = es.out | (count <= 1) | state.visited | (jnp.arange(cfg.n_nodes) == robot)
+        bits = jnp.where(out[:, None], jnp.uint32(0), bits)
         reach = prep.apsp[robot] < INF
-        candidate = prep.valid & reach & (jnp.arange(cfg.n_nodes) != robot)
-        same = jnp.all(unseen == es.last_unseen)
-        uncovered = pack_bits(unseen)
-        covers = jax.vmap(lambda k: bitset_cover(k, prep.cover_bits, uncovered, candidate, v))(
+        candidate = prep.valid & reach & ~out
+        same = jnp.all(live == es.last_live) & jnp.all(points == es.last_points) & jnp.all(out == es.out)
+        uncovered = jnp.full(bits.shape[1], 0xFFFFFFFF, jnp.uint32)
+        covers = jax.vmap(lambda k: bitset_cover(k, bits, uncovered, candidate, v, min_gain=2))(
             jax.random.split(k_try, tries))
         covers = jnp.where(same, jnp.broadcast_to(es.last_chosen, covers.shape), covers)
 
@@ -187,8 +238,7 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         # still covers something (re-solving from the next node can flip the tour's first
         # viewpoint back and forth between two nodes forever).
         lt = jnp.maximum(es.last_target, 0)
-        keep = same & (es.last_target >= 0) & (es.last_target != robot) & candidate[lt] \
-            & (jax.lax.population_count(prep.cover_bits[lt] & uncovered).sum() > 0)
+        keep = same & (es.last_target >= 0) & candidate[lt]
         target = jnp.where(keep, es.last_target, firsts[best])
         # one hop along a shortest ground-truth path that is also an edge the robot sees
         nb = nbr_t[robot]
@@ -200,7 +250,7 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         plan = jnp.full(fb_plan.shape, -1, jnp.int32).at[0].set(hop)
         plan = plan.at[1].set(jnp.where(has, target, -1))
         plan = jnp.where(has, plan, fb_plan)
-        new = ExpertState(key=key, prep=prep, last_unseen=unseen, last_chosen=covers[best],
+        new = ExpertState(key=key, prep=prep, out=out, last_live=live, last_points=points, last_chosen=covers[best],
                           last_target=jnp.where(has, target, -1).astype(jnp.int32))
         return hop.astype(jnp.int32), new, plan
 
