@@ -74,8 +74,12 @@ BENCH: dict = {}
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
           shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = 256,
           random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None,
-          skip_maps: int = 0, first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64) -> None:
+          skip_maps: int = 0, first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64,
+          sensor_footprint: int = 1) -> None:
     """Generate (or resume) a demonstration corpus with the ground-truth planner.
+
+    ``--sensor-footprint 1`` (default) is SPEC.md's lidar, 3 the authors' earlier 3 x 3
+    patch (the corpus records it; training follows the corpus).
 
     ``--workers W`` runs W single-threaded processes on the shards i/W of the episode range
     (each a resumable corpus under OUT.parts/), then merges them into OUT.
@@ -103,6 +107,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
             args += ["--first-episode", str(first_episode)]
         if takeover:
             args += ["--takeover", str(takeover), "--takeover-max", str(takeover_max)]
+        args += ["--sensor-footprint", str(sensor_footprint)]
         print(json.dumps(run_workers(args, Path(out), workers)))
         return
     from dare_jax.cli import _setup_jax
@@ -111,7 +116,8 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
     from dare_jax.config import EnvConfig
     from dare_jax.data.demos import generate
 
-    res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps), shard=shard, batch=batch,
+    res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint),
+                   shard=shard, batch=batch,
                    random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps,
                    skip_maps=skip_maps, first_episode=first_episode, takeover=takeover, takeover_max=takeover_max)
     print(json.dumps(res))
