@@ -202,23 +202,21 @@ def pack_lattice_batch(node_features: jax.Array, node_mask: jax.Array, edge_mask
     rank = jnp.cumsum(flat_valid.astype(jnp.int32)) - 1
     row_of = jnp.where(flat_valid & (rank < capacity), rank, capacity).astype(jnp.int32)  # [B*N]
     (src,) = jnp.nonzero(flat_valid, size=capacity, fill_value=b * n)  # source slot of each row
-    src = src.astype(jnp.int32)
     valid = src < b * n
-    g_of, s_of = jnp.minimum(src, b * n - 1) // n, jnp.minimum(src, b * n - 1) % n
+    src = jnp.minimum(src, b * n - 1).astype(jnp.int32)  # padding rows read the last slot, then are masked
+    g_of, s_of = src // n, src % n
     lat = jnp.asarray(_lattice_nbr(cfg), jnp.int32)  # [N, K], -1 off the lattice
     nb_slot = lat[s_of]  # [C, K]
     nb_row = jnp.where((nb_slot >= 0) & valid[:, None], row_of[g_of[:, None] * n + jnp.maximum(nb_slot, 0)],
                        capacity).astype(jnp.int32)
-    feats = jnp.where(valid[:, None], node_features.reshape(b * n, -1)[jnp.minimum(src, b * n - 1)], 0.0)
-    edge = edge_mask.reshape(b * n, kk)[jnp.minimum(src, b * n - 1)] & valid[:, None] & (nb_row < capacity)
+    feats = jnp.where(valid[:, None], node_features.reshape(b * n, -1)[src], 0.0)
+    edge = edge_mask.reshape(b * n, kk)[src] & valid[:, None] & (nb_row < capacity)
     rows = jnp.arange(capacity, dtype=jnp.int32)
     pos = nb_row - ((rows // block) * block - block)[:, None]
     band = jnp.zeros((capacity, 3 * block), bool).at[rows[:, None], jnp.where(edge, pos, 3 * block)].set(
         True, mode="drop")
     rob = row_of[jnp.arange(b, dtype=jnp.int32) * n + robot.astype(jnp.int32)]
-    nbr_slot = lat[robot.astype(jnp.int32)]  # [B, K]
-    nbr_rows = jnp.where(nbr_slot >= 0, row_of[jnp.arange(b, dtype=jnp.int32)[:, None] * n + jnp.maximum(nbr_slot, 0)],
-                         capacity).astype(jnp.int32)
+    nbr_rows = jnp.take(nb_row, rob, axis=0, mode="clip")  # the robot rows' neighbour rows
     g = FlatGraph(feats=feats.astype(jnp.float32), nbr=nb_row, edge=edge, graph=jnp.where(valid, g_of, 0),
                   valid=valid, robot=rob.astype(jnp.int32), band=band)
     return g, nbr_rows, total <= capacity
