@@ -165,3 +165,28 @@ def test_ground_truth_frontiers_follow_the_authors_rule():
     assert live[idx[(1, 1)]]  # its walls (0..2, 0) are mostly unseen
     belief[1, 1] = FREE
     assert not np.asarray(live_frontiers(P, jnp.asarray(belief)))[idx[(1, 1)]]  # seen free
+
+
+def test_expert_hop_tie_break_is_the_longest_hop_and_turns_with_the_lattice():
+    """Where shortest paths tie, the planner takes the longest first hop (one 8 m edge, not
+    two 4 m ones), and the choice rotates and mirrors with the world, so demonstrations agree
+    with their symmetric copies (``augment``). In open space a path through neighbour k is
+    its edge plus the straight line on."""
+    from dare_jax.planners.expert import hop_tie_break
+
+    w = 21
+    off = lattice.neighbour_offsets(TINY).astype(np.float32)
+    length = lattice.edge_lengths(TINY)
+    scale = float(length[np.argmax(np.abs(off).sum(1) == 1)])  # metres per lattice unit
+    robot = 10 * w + 10
+    mats = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
+                                  [[-1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1], [1, 0]], [[0, -1], [-1, 0]])]
+    pick = jax.jit(lambda via, t: hop_tie_break(via, jnp.int32(robot), t, jnp.asarray(off), jnp.asarray(length), w))
+    for goal, want in (((4, 0), (2, 0)), ((4, 4), (2, 2)), ((4, 2), (2, 1))):
+        for m in mats:
+            g = m @ np.array(goal)
+            via = length + scale * np.linalg.norm(g[None, :] - off, axis=1)
+            via[np.all(off == 0, axis=1)] = 1e9  # no self hop
+            target = (10 + g[1]) * w + (10 + g[0])
+            k = int(pick(jnp.asarray(via, jnp.float32), jnp.int32(target)))
+            np.testing.assert_array_equal(off[k], m @ np.array(want), err_msg=f"goal {g.tolist()}")

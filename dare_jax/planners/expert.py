@@ -21,7 +21,8 @@ Each step (the authors' ``update_ground_truth_graph`` and ``plan_coverage_paths`
   the targets it still covers, remove those, drop nodes left with at most 1, repeat) run
   vectorised; each chosen set gets the shortest open tour from the robot (JAX nearest
   neighbour + 2-opt + or-opt on the all-pairs distances); the shortest tour wins and the
-  robot takes one hop along the shortest path to its first viewpoint. When the targets did
+  robot takes one hop along the shortest path to its first viewpoint (where paths tie, the
+  longest hop, then the one pointing most nearly at it: ``hop_tie_break``). When the targets did
   not change since the last step, the last viewpoints are reused (no new set cover), and
   the robot keeps heading for its last target while it still covers something. With no
   viewpoint left but utility in the belief, it goes to the nearest node with utility.
@@ -192,12 +193,37 @@ def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.A
     return jnp.concatenate([gt_bits, b_bits], -1), live, points
 
 
+TIE_M = 1e-2  # paths within this many metres of the shortest count as ties
+
+
+def hop_tie_break(via: jax.Array, robot: jax.Array, target: jax.Array, off: jax.Array, length: jax.Array,
+                  lattice_w: int) -> jax.Array:
+    """Neighbour slot of the hop to take, given ``via[k]`` (path length to the target through
+    neighbour k, INF where k is no edge).
+
+    Of the hops that start a shortest path, take the longest (the authors' Dijkstra paths
+    reach a node by its direct edge before the two half-length hops that tie with it), then
+    the one pointing most nearly at the target. Unlike the first neighbour in slot order,
+    this choice does not depend on the lattice's orientation (up to exact mirror ties), so
+    the demonstrations agree with their rotated and flipped copies (``augment``), and the
+    expert takes fewer, longer hops for the same distance.
+    """
+    ti, tj = jnp.divmod(target, lattice_w)
+    ri, rj = jnp.divmod(robot, lattice_w)
+    d = jnp.stack([tj - rj, ti - ri]).astype(jnp.float32)
+    cos = (off @ d) / (jnp.maximum(length, 1e-6) * jnp.maximum(jnp.linalg.norm(d), 1e-6))
+    # lengths differ by >= 0.9 m between offset classes, so 1e-3 * cos only orders equal lengths
+    score = jnp.where(via <= via.min() + TIE_M, length + 1e-3 * cos, -jnp.inf)
+    return jnp.argmax(score)
+
+
 def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_iters: int = 128,
                 restarts: int = 1, max_cells: int = 4096) -> Planner:
     if max_cells % 32:
         raise ValueError(f"max_cells must be a multiple of 32, got {max_cells}")
     nbr_t = jnp.asarray(lattice.neighbour_table(cfg)[0])
     length_t = jnp.asarray(lattice.edge_lengths(cfg))
+    off_t = jnp.asarray(lattice.neighbour_offsets(cfg), jnp.float32)
     v = max_viewpoints
 
     def init(key, state):
@@ -242,8 +268,9 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         target = jnp.where(keep, es.last_target, firsts[best])
         # one hop along a shortest ground-truth path that is also an edge the robot sees
         nb = nbr_t[robot]
-        via = jnp.where(g.edges[robot] & (nb != robot), length_t + prep.apsp[nb, jnp.maximum(target, 0)], INF)
-        k = jnp.argmin(via)
+        tgt = jnp.maximum(target, 0)
+        via = jnp.where(g.edges[robot] & (nb != robot), length_t + prep.apsp[nb, tgt], INF)
+        k = hop_tie_break(via, robot, tgt, off_t, length_t, cfg.lattice_w)
         has = (target >= 0) & (via[k] < INF)
         fb_hop, _, fb_plan = nearest_act((), state)
         hop = jnp.where(has, nb[k], fb_hop)
