@@ -170,23 +170,25 @@ def test_ground_truth_frontiers_follow_the_authors_rule():
 def test_expert_hop_tie_break_is_the_longest_hop_and_turns_with_the_lattice():
     """Where shortest paths tie, the planner takes the longest first hop (one 8 m edge, not
     two 4 m ones), and the choice rotates and mirrors with the world, so demonstrations agree
-    with their symmetric copies (``augment``). In open space a path through neighbour k is
-    its edge plus the straight line on."""
+    with their symmetric copies (``augment``, whose slot and hop tables map the case here).
+    In open space a path through neighbour k is its edge plus the straight line on."""
+    from dare_jax.data import symmetry
     from dare_jax.planners.expert import hop_tie_break
 
-    w = 21
-    off = lattice.neighbour_offsets(TINY).astype(np.float32)
+    w = TINY.lattice_w
+    tb = symmetry.tables(TINY)
+    off = lattice.neighbour_offsets(TINY).astype(np.float32)  # (dj, di)
     length = lattice.edge_lengths(TINY)
     scale = float(length[np.argmax(np.abs(off).sum(1) == 1)])  # metres per lattice unit
-    robot = 10 * w + 10
-    mats = [np.array(m) for m in ([[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]],
-                                  [[-1, 0], [0, 1]], [[1, 0], [0, -1]], [[0, 1], [1, 0]], [[0, -1], [-1, 0]])]
-    pick = jax.jit(lambda via, t: hop_tie_break(via, jnp.int32(robot), t, jnp.asarray(off), jnp.asarray(length), w))
+    robot = 2 * w + 2
+    pick = jax.jit(lambda via, r, t: hop_tie_break(via, r, t, jnp.asarray(off), jnp.asarray(length), w))
     for goal, want in (((4, 0), (2, 0)), ((4, 4), (2, 2)), ((4, 2), (2, 1))):
-        for m in mats:
-            g = m @ np.array(goal)
-            via = length + scale * np.linalg.norm(g[None, :] - off, axis=1)
-            via[np.all(off == 0, axis=1)] = 1e9  # no self hop
-            target = (10 + g[1]) * w + (10 + g[0])
-            k = int(pick(jnp.asarray(via, jnp.float32), jnp.int32(target)))
-            np.testing.assert_array_equal(off[k], m @ np.array(want), err_msg=f"goal {g.tolist()}")
+        via = length + scale * np.linalg.norm(np.array(goal, np.float32)[None, :] - off, axis=1)
+        via[lattice.self_slot(TINY)] = 1e9  # no self hop
+        target = (2 + goal[1]) * w + (2 + goal[0])
+        k0 = int(pick(jnp.asarray(via, jnp.float32), jnp.int32(robot), jnp.int32(target)))
+        np.testing.assert_array_equal(off[k0], want, err_msg=f"goal {goal}")
+        for s in range(1, symmetry.n_symmetries(TINY)):
+            k = int(pick(jnp.asarray(via[tb["k_inv"][s]], jnp.float32), jnp.int32(tb["slot"][s, robot]),
+                         jnp.int32(tb["slot"][s, target])))
+            assert k == tb["k"][s, k0], f"goal {goal}, symmetry {s}: hop {off[k]} for {off[tb['k'][s, k0]]}"
