@@ -26,31 +26,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dare_jax.config import EnvConfig  # noqa: E402
 from dare_jax.evaluation.harness import run_planner  # noqa: E402
+from dare_jax.evaluation.stats import path_anatomy  # noqa: E402
 from dare_jax.graph import lattice  # noqa: E402
 from dare_jax.maps.sources import resolve_maps  # noqa: E402
 from dare_jax.planners import get_planner  # noqa: E402
-
-
-def anatomy(seq: np.ndarray, cfg: EnvConfig) -> dict:
-    """Split the path through lattice slots ``seq`` (start first) into new and revisit hops."""
-    i, j = np.divmod(seq, cfg.lattice_w)
-    hop = np.hypot(np.diff(i), np.diff(j)) * cfg.node_resolution
-    seen = {int(seq[0])}
-    new_m = back_m = 0.0
-    new_n = back_n = reversals = 0
-    for t in range(1, len(seq)):
-        if seq[t] == seq[t - 1]:
-            continue
-        if int(seq[t]) in seen:
-            back_n += 1
-            back_m += hop[t - 1]
-        else:
-            new_n += 1
-            new_m += hop[t - 1]
-            seen.add(int(seq[t]))
-        reversals += int(t >= 2 and seq[t] == seq[t - 2])
-    return {"distance_m": new_m + back_m, "new_hops": new_n, "new_m": new_m, "revisit_hops": back_n,
-            "revisit_m": back_m, "reversals": reversals}
 
 
 def main() -> None:
@@ -77,7 +56,7 @@ def main() -> None:
         for e in range(len(names)):
             s0, _ = lattice.cell_to_node(jnp.asarray(start[e]), jnp.asarray(start[e]), cfg)
             seq = np.concatenate([[int(s0)], nodes[: int(res["steps"][e]), e]])
-            r = anatomy(seq, cfg)
+            r = path_anatomy(seq, cfg.lattice_w, cfg.node_resolution)
             if abs(r["distance_m"] - float(res["distance_m"][e])) > 1e-2 * max(1.0, r["distance_m"]):
                 raise SystemExit(f"{p} on {names[e]}: hops sum to {r['distance_m']:.2f} m, the env "
                                  f"says {float(res['distance_m'][e]):.2f} m")

@@ -10,7 +10,7 @@ from scipy import stats
 
 from dare_jax.config import EnvConfig
 from dare_jax.evaluation.harness import evaluate
-from dare_jax.evaluation.stats import gap, paired_comparison
+from dare_jax.evaluation.stats import gap, paired_comparison, path_anatomy
 
 
 def test_paired_comparison_against_hand_computation():
@@ -25,6 +25,19 @@ def test_paired_comparison_against_hand_computation():
     assert gap(563.0, 499.0) == pytest.approx(0.12826, abs=1e-4)
     with pytest.raises(ValueError):
         paired_comparison(a, b[:3])
+
+
+def test_path_anatomy_splits_new_and_revisit_hops():
+    # 5-wide lattice, 4 m spacing: 0 -> 1 -> 2 (new), back to 1 (revisit, A-B-A reversal),
+    # a repeated slot (no hop), 1 -> 6 (new), 6 -> 0 (diagonal revisit, not a reversal)
+    r = path_anatomy([0, 1, 2, 1, 1, 6, 0], lattice_w=5, node_resolution=4.0)
+    assert (r["new_hops"], r["revisit_hops"], r["reversals"]) == (3, 2, 1)
+    assert r["new_m"] == pytest.approx(12.0)
+    assert r["revisit_m"] == pytest.approx(4.0 + 4.0 * np.sqrt(2.0))
+    assert r["distance_m"] == pytest.approx(r["new_m"] + r["revisit_m"])
+    assert path_anatomy([7], 5, 4.0)["distance_m"] == 0.0
+    with pytest.raises(ValueError, match="start slot"):
+        path_anatomy([], 5, 4.0)
 
 
 def test_evaluate_writes_outputs(tmp_path):

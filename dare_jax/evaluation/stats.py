@@ -31,3 +31,33 @@ def paired_comparison(a: np.ndarray, b: np.ndarray) -> dict:
 def gap(mean: float, ref_mean: float) -> float:
     """Relative gap of a mean distance to a reference planner's (0.128 = 12.8% longer)."""
     return float(mean / ref_mean - 1.0) if ref_mean > 0 and math.isfinite(ref_mean) else float("nan")
+
+
+def path_anatomy(seq, lattice_w: int, node_resolution: float) -> dict:
+    """Split a path through lattice slots ``seq`` (start first) into hops that reach a node
+    for the first time and hops back onto a visited one (``revisit``); a repeated slot (a
+    refused or finished step) is no hop. ``reversals``: hops straight back to the slot of
+    two moves before (A -> B -> A)."""
+    seq = [int(s) for s in np.asarray(seq).reshape(-1)]
+    if not seq:
+        raise ValueError("path_anatomy needs a path with at least its start slot")
+    seen = {seq[0]}
+    moves = [seq[0]]
+    new_m = back_m = 0.0
+    new_n = back_n = reversals = 0
+    for a, b in zip(seq[:-1], seq[1:]):
+        if a == b:
+            continue
+        (ia, ja), (ib, jb) = divmod(a, lattice_w), divmod(b, lattice_w)
+        length = math.hypot(ib - ia, jb - ja) * node_resolution
+        if b in seen:
+            back_n += 1
+            back_m += length
+        else:
+            new_n += 1
+            new_m += length
+            seen.add(b)
+        reversals += int(len(moves) >= 2 and moves[-2] == b)
+        moves.append(b)
+    return {"distance_m": new_m + back_m, "new_hops": new_n, "new_m": new_m, "revisit_hops": back_n,
+            "revisit_m": back_m, "reversals": reversals}
