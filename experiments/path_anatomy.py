@@ -19,15 +19,13 @@ import json
 import sys
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dare_jax.config import EnvConfig  # noqa: E402
-from dare_jax.evaluation.harness import run_planner  # noqa: E402
+from dare_jax.evaluation.harness import run_planner, start_nodes  # noqa: E402
 from dare_jax.evaluation.stats import path_anatomy  # noqa: E402
-from dare_jax.graph import lattice  # noqa: E402
 from dare_jax.maps.sources import resolve_maps  # noqa: E402
 from dare_jax.planners import get_planner  # noqa: E402
 
@@ -46,6 +44,7 @@ def main() -> None:
     a = ap.parse_args()
     cfg = EnvConfig(max_steps=a.max_steps)
     names, free, start = resolve_maps(a.maps, cfg, a.limit)
+    s0 = start_nodes(start, cfg)
     rows: dict[str, list[dict]] = {}
     for p in a.planners.split(","):
         opts = {"weights": a.weights, "votes": a.votes} if p == "dare" else {}
@@ -54,8 +53,7 @@ def main() -> None:
         nodes = np.concatenate([t[0] for t in traces], axis=1)  # [T, B] slot after each step
         rows[p] = []
         for e in range(len(names)):
-            s0, _ = lattice.cell_to_node(jnp.asarray(start[e]), jnp.asarray(start[e]), cfg)
-            seq = np.concatenate([[int(s0)], nodes[: int(res["steps"][e]), e]])
+            seq = np.concatenate([[int(s0[e])], nodes[: int(res["steps"][e]), e]])
             r = path_anatomy(seq, cfg.lattice_w, cfg.node_resolution)
             if abs(r["distance_m"] - float(res["distance_m"][e])) > 1e-2 * max(1.0, r["distance_m"]):
                 raise SystemExit(f"{p} on {names[e]}: hops sum to {r['distance_m']:.2f} m, the env "

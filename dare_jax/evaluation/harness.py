@@ -29,6 +29,14 @@ def episode_keys(seed: int, n: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
 
 
+def start_nodes(start, cfg: EnvConfig) -> np.ndarray:
+    """Lattice slot each episode starts on (``start`` int[B, 2] cells), one batched call."""
+    from dare_jax.graph import lattice
+
+    s = jnp.asarray(start)
+    return np.asarray(jax.vmap(lambda c: lattice.cell_to_node(c, c, cfg)[0])(s))
+
+
 def run_planner(planner, free, start, cfg: EnvConfig, seed: int, batch: int, record: bool = False,
                 progress: tqdm | None = None):
     """All episodes of one planner in batches. Returns per-episode arrays (and traces)."""
@@ -100,15 +108,14 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
 
 
 def _write_gifs(folder: Path, names, free, start, traces, cfg, gif_limit):
-    from dare_jax.graph import lattice
     from dare_jax.viz import episode_frames, write_gif
 
     nodes = np.concatenate([t[0] for t in traces], axis=1)
     plans = np.concatenate([t[1] for t in traces], axis=1)
     n = len(names) if gif_limit is None else min(gif_limit, len(names))
+    s0 = start_nodes(start[:n], cfg)
     for i in range(n):
-        s0, _ = lattice.cell_to_node(jnp.asarray(start[i]), jnp.asarray(start[i]), cfg)
-        seq = np.concatenate([[int(s0)], nodes[:, i]])
+        seq = np.concatenate([[int(s0[i])], nodes[:, i]])
         moved = np.nonzero(np.diff(seq) != 0)[0]
         t_end = int(moved[-1]) + 2 if len(moved) else 1
         seq = seq[:t_end]
