@@ -151,3 +151,19 @@ def test_card_remakes_the_corpus_commands():
     assert "--first-episode 100000 --takeover w.npz --takeover-max 96 --workers 2 --out d" in cmd
     assert "--shard" not in cmd
     assert _demos_command("x", {"producer": "tests"}).startswith("# x: written by tests")
+
+
+def test_card_evaluation_section(tmp_path):
+    """The card's Evaluation block: evaluate's table.md verbatim when beside results.json, else a table
+    built from results.json; the maps line appears once either way."""
+    from dare_jax.train.card import evaluation_section
+
+    res = {"config": {"maps": "M", "n_maps": 2, "seed": 0, "max_steps": 256},
+           "planners": {"dare": {"mean_m": 601.25, "std_m": 94.9, "success_rate": 1.0, "mean_steps": 82.93}}}
+    (tmp_path / "results.json").write_text(json.dumps(res))
+    assert evaluation_section(None) == [] and evaluation_section(tmp_path / "nope.json") == []
+    text = "\n".join(evaluation_section(tmp_path / "results.json"))
+    assert "| dare | 601.2 ± 94.9 | 100% | 82.9 |" in text and text.count("Maps: M (2)") == 1
+    (tmp_path / "table.md").write_text("Maps: `M` (2 maps), step cap 256, seed 0.\n\n| planner |\n|---|\n| dare |\n\n")
+    text = "\n".join(evaluation_section(tmp_path / "results.json"))
+    assert text.count("Maps:") == 1 and "| dare |" in text and "601" not in text
