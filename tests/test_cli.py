@@ -159,11 +159,13 @@ def test_card_evaluation_section(tmp_path):
     from dare_jax.train.card import evaluation_section
 
     res = {"config": {"maps": "M", "n_maps": 2, "seed": 0, "max_steps": 256},
-           "planners": {"dare": {"mean_m": 601.25, "std_m": 94.9, "success_rate": 1.0, "mean_steps": 82.93}}}
+           "planners": {n: {"mean_m": m, "std_m": 94.9, "success_rate": 1.0, "mean_steps": 82.93,
+                            "episodes": [{"distance_m": m - 1}, {"distance_m": m + 1}]}
+                        for n, m in (("optimal", 500.0), ("tare", 550.0), ("dare", 601.25))}}
     (tmp_path / "results.json").write_text(json.dumps(res))
     assert evaluation_section(None) == [] and evaluation_section(tmp_path / "nope.json") == []
     text = "\n".join(evaluation_section(tmp_path / "results.json"))
-    assert "| dare | 601.2 ± 94.9 | 100% | 82.9 |" in text and text.count("Maps: M (2)") == 1
+    assert "| dare | 601.2 ± 94.9 | 100% | 82.9 | +20.2% | - | 0% |" in text and text.count("Maps:") == 1
     (tmp_path / "table.md").write_text("Maps: `M` (2 maps), step cap 256, seed 0.\n\n| planner |\n|---|\n| dare |\n\n")
     text = "\n".join(evaluation_section(tmp_path / "results.json"))
     assert text.count("Maps:") == 1 and "| dare |" in text and "601" not in text

@@ -86,14 +86,11 @@ def evaluation_section(eval_results: Path | None) -> list[str]:
     if not (eval_results and Path(eval_results).is_file()):
         return []
     table = Path(eval_results).with_name("table.md")
-    if table.is_file():  # evaluate's table.md already opens with the maps, cap and seed
+    if table.is_file():  # evaluate's table.md (the same table, possibly edited by hand)
         return ["## Evaluation", "", table.read_text().rstrip("\n"), ""]
-    res = json.loads(Path(eval_results).read_text())
-    rows = [f"| {name} | {r['mean_m']:.1f} ± {r['std_m']:.1f} | {r['success_rate']:.0%} | {r['mean_steps']:.1f} |"
-            for name, r in res["planners"].items()]
-    return ["## Evaluation", "", f"Maps: {res['config']['maps']} ({res['config']['n_maps']}), "
-            f"seed {res['config']['seed']}, step cap {res['config']['max_steps']}.", "",
-            "| planner | distance (m) | success | steps |", "|---|---|---|---|", *rows, ""]
+    from dare_jax.evaluation.report import markdown_table  # the table evaluate writes as table.md
+
+    return ["## Evaluation", "", markdown_table(json.loads(Path(eval_results).read_text())).rstrip("\n"), ""]
 
 
 def _is_takeover(meta: dict) -> bool:
