@@ -10,7 +10,7 @@ from scipy import stats
 
 from dare_jax.config import EnvConfig
 from dare_jax.evaluation.harness import evaluate
-from dare_jax.evaluation.stats import gap, paired_comparison, path_anatomy
+from dare_jax.evaluation.stats import gap, paired_comparison, path_anatomy, seed_averaged_comparison
 
 
 def test_paired_comparison_against_hand_computation():
@@ -25,6 +25,24 @@ def test_paired_comparison_against_hand_computation():
     assert gap(563.0, 499.0) == pytest.approx(0.12826, abs=1e-4)
     with pytest.raises(ValueError):
         paired_comparison(a, b[:3])
+
+
+
+def test_seed_averaged_comparison():
+    """Per-map means over seeds, then the paired test; seed means reported row by row."""
+    rng = np.random.default_rng(0)
+    base = rng.normal(600, 90, 50)
+    a = base - 10 + rng.normal(0, 20, (3, 50))  # A is 10 m shorter, three noisy seeds
+    b = base + rng.normal(0, 20, (2, 50))
+    r = seed_averaged_comparison(a, b)
+    d = a.mean(0) - b.mean(0)
+    assert r["mean_diff_m"] == pytest.approx(d.mean()) and r["se_m"] == pytest.approx(d.std(ddof=1) / np.sqrt(50))
+    assert r["p_value"] == pytest.approx(stats.ttest_rel(a.mean(0), b.mean(0), alternative="less").pvalue)
+    assert r["p_value"] < 0.01 and (r["seeds_a"], r["seeds_b"]) == (3, 2)
+    assert r["seed_means_a_m"] == pytest.approx(list(a.mean(1))) and r["mean_b_m"] == pytest.approx(b.mean())
+    assert seed_averaged_comparison(a[0], b[0])["p_value"] == pytest.approx(paired_comparison(a[0], b[0])["p_value"])
+    with pytest.raises(ValueError, match="same >= 2 maps"):
+        seed_averaged_comparison(a, b[:, :10])
 
 
 def test_path_anatomy_splits_new_and_revisit_hops():

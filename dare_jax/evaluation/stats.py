@@ -28,6 +28,28 @@ def paired_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     return {"win_rate": wins, "t": t, "p_value": p, "mean_diff_m": float(np.mean(a - b)), "n": int(len(a))}
 
 
+
+def seed_averaged_comparison(a: np.ndarray, b: np.ndarray) -> dict:
+    """Planner (or weight file) A against B on the same maps over several evaluation seeds.
+
+    ``a``: [seeds_a, maps] and ``b``: [seeds_b, maps] distances (one row per ``evaluate --seed``;
+    a stochastic policy's sampling noise is what the seeds vary). Each map's distance is averaged
+    over its seeds, then compared as in ``paired_comparison``. ``se_m``: standard error of the mean
+    difference; ``seed_means_*``: the 100-map means seed by seed, whose spread is how much one
+    evaluation of that planner moves with the seed alone.
+    """
+    a = np.atleast_2d(np.asarray(a, np.float64))
+    b = np.atleast_2d(np.asarray(b, np.float64))
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or a.shape[1] < 2:
+        raise ValueError(f"seed-averaged comparison needs [seeds, maps] arrays on the same >= 2 maps, "
+                         f"got {a.shape} and {b.shape}")
+    d = a.mean(0) - b.mean(0)
+    out = paired_comparison(a.mean(0), b.mean(0))
+    out.update(se_m=float(d.std(ddof=1) / math.sqrt(len(d))), mean_a_m=float(a.mean()), mean_b_m=float(b.mean()),
+               seeds_a=int(a.shape[0]), seeds_b=int(b.shape[0]),
+               seed_means_a_m=[float(x) for x in a.mean(1)], seed_means_b_m=[float(x) for x in b.mean(1)])
+    return out
+
 def gap(mean: float, ref_mean: float) -> float:
     """Relative gap of a mean distance to a reference planner's (0.128 = 12.8% longer)."""
     return float(mean / ref_mean - 1.0) if ref_mean > 0 and math.isfinite(ref_mean) else float("nan")
