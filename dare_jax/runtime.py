@@ -30,19 +30,22 @@ def batch_sharding():
 
 
 CACHE_OFF = ("off", "0", "none", "false")
+CACHE_ON = ("on", "1", "true", "yes")  # the default folder, not a folder named "on"
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache (``$DARE_JAX_CACHE`` or ~/.cache/dare-jax/xla).
 
-    ``DARE_JAX_CACHE=off`` turns it off instead (returns None), whatever ``path`` says. The
-    test suite runs that way (see tests/conftest.py)."""
+    ``DARE_JAX_CACHE=off`` turns it off instead (returns None), whatever ``path`` says; ``=on``
+    means the default folder. The test suite runs with it off (see tests/conftest.py)."""
     import jax
 
     if os.environ.get("DARE_JAX_CACHE", "").strip().lower() in CACHE_OFF:
         jax.config.update("jax_enable_compilation_cache", False)
         return None
-    path = Path(path or os.environ.get("DARE_JAX_CACHE") or Path.home() / ".cache" / "dare-jax" / "xla")
+    env = os.environ.get("DARE_JAX_CACHE", "").strip()
+    env = "" if env.lower() in CACHE_ON else env
+    path = Path(path or env or Path.home() / ".cache" / "dare-jax" / "xla")
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -169,3 +169,25 @@ def test_card_evaluation_section(tmp_path):
     (tmp_path / "table.md").write_text("Maps: `M` (2 maps), step cap 256, seed 0.\n\n| planner |\n|---|\n| dare |\n\n")
     text = "\n".join(evaluation_section(tmp_path / "results.json"))
     assert text.count("Maps:") == 1 and "| dare |" in text and "601" not in text
+
+
+def test_compilation_cache_env(tmp_path, monkeypatch):
+    """DARE_JAX_CACHE=on is the default folder (not a folder named "on"); =off turns the cache off."""
+    import jax
+
+    from dare_jax.runtime import enable_compilation_cache
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    enabled, folder = jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("DARE_JAX_CACHE", "on")
+        assert enable_compilation_cache() == tmp_path / "home" / ".cache" / "dare-jax" / "xla"
+        assert not (tmp_path / "on").exists()
+        monkeypatch.setenv("DARE_JAX_CACHE", str(tmp_path / "c"))
+        assert enable_compilation_cache() == tmp_path / "c" and (tmp_path / "c").is_dir()
+        monkeypatch.setenv("DARE_JAX_CACHE", "off")
+        assert enable_compilation_cache() is None and not jax.config.jax_enable_compilation_cache
+    finally:  # the suite's own cache setting (conftest) for the tests after this one
+        jax.config.update("jax_enable_compilation_cache", enabled)
+        jax.config.update("jax_compilation_cache_dir", folder)
