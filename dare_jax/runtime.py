@@ -40,12 +40,11 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     means the default folder. The test suite runs with it off (see tests/conftest.py)."""
     import jax
 
-    if os.environ.get("DARE_JAX_CACHE", "").strip().lower() in CACHE_OFF:
+    env = os.environ.get("DARE_JAX_CACHE", "").strip()
+    if env.lower() in CACHE_OFF:
         jax.config.update("jax_enable_compilation_cache", False)
         return None
-    env = os.environ.get("DARE_JAX_CACHE", "").strip()
-    env = "" if env.lower() in CACHE_ON else env
-    path = Path(path or env or Path.home() / ".cache" / "dare-jax" / "xla")
+    path = Path(path or (env if env.lower() not in CACHE_ON else "") or Path.home() / ".cache" / "dare-jax" / "xla")
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -27,7 +27,6 @@ def test_paired_comparison_against_hand_computation():
         paired_comparison(a, b[:3])
 
 
-
 def test_seed_averaged_comparison():
     """Per-map means over seeds, then the paired test; seed means reported row by row."""
     rng = np.random.default_rng(0)

@@ -28,7 +28,6 @@ def paired_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     return {"win_rate": wins, "t": t, "p_value": p, "mean_diff_m": float(np.mean(a - b)), "n": int(len(a))}
 
 
-
 def seed_averaged_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     """Planner (or weight file) A against B on the same maps over several evaluation seeds.
 
@@ -43,12 +42,14 @@ def seed_averaged_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or a.shape[1] < 2:
         raise ValueError(f"seed-averaged comparison needs [seeds, maps] arrays on the same >= 2 maps, "
                          f"got {a.shape} and {b.shape}")
-    d = a.mean(0) - b.mean(0)
-    out = paired_comparison(a.mean(0), b.mean(0))
+    a_maps, b_maps = a.mean(0), b.mean(0)
+    d = a_maps - b_maps
+    out = paired_comparison(a_maps, b_maps)
     out.update(se_m=float(d.std(ddof=1) / math.sqrt(len(d))), mean_a_m=float(a.mean()), mean_b_m=float(b.mean()),
                seeds_a=int(a.shape[0]), seeds_b=int(b.shape[0]),
                seed_means_a_m=[float(x) for x in a.mean(1)], seed_means_b_m=[float(x) for x in b.mean(1)])
     return out
+
 
 def gap(mean: float, ref_mean: float) -> float:
     """Relative gap of a mean distance to a reference planner's (0.128 = 12.8% longer)."""
