@@ -4,7 +4,8 @@
         [--first 100] [--n-maps 20] [--tries 10] [--ortools-s 1.0] [--out outputs/tour_quality.json]
 
 For maps ``first .. first + n_maps`` (string order; the default skips the 100 evaluation
-maps) the ground-truth planner's set covers at the start pose give ``tries`` instances
+maps) the ground-truth planner's set covers at its first step (its targets, candidates and
+``min_gain`` exactly as ``make_expert`` builds them) give ``tries`` instances
 each (robot node + chosen viewpoints, all-pairs graph distances). Each is solved by the
 JAX solver with the planner's default settings and with more restarts, and by OR-Tools
 (guided local search, ``--ortools-s`` seconds); prints JSON with the cost ratios.
@@ -26,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dare_jax.config import EnvConfig  # noqa: E402
 from dare_jax.env import env as E  # noqa: E402
-from dare_jax.env.types import FREE  # noqa: E402
+from dare_jax.graph.graph import INF  # noqa: E402
 from dare_jax.maps.io import list_maps, load_map  # noqa: E402
-from dare_jax.planners.expert import bitset_cover, pack_bits, prepare  # noqa: E402
+from dare_jax.planners.expert import bitset_cover, node_targets, prepare  # noqa: E402
 from dare_jax.planners.tour import ortools_open_tour, solve_open_tour  # noqa: E402
 
 
@@ -38,14 +39,18 @@ def instances(maps_dir, first, n_maps, tries, cfg, v=48):
 
     @jax.jit
     def covers(free, start, key):
+        # the planner's first step (``make_expert``'s act): its targets and candidates
         st = E.reset(key, free, start, cfg)
         prep = prepare(free, start, cfg)
-        seen = st.belief[prep.f_cells[:, 1], prep.f_cells[:, 0]] == FREE
-        unseen = prep.f_mask & ~seen
-        cand = prep.valid & (prep.apsp[st.node] < 1e8) & (jnp.arange(cfg.n_nodes) != st.node)
-        ch = jax.vmap(lambda k: bitset_cover(k, prep.cover_bits, pack_bits(unseen), cand, v))(
+        bits, _, _ = node_targets(prep, st, cfg)
+        robot = st.graph.robot
+        out = (jax.lax.population_count(bits).sum(-1) <= 1) | st.visited | (jnp.arange(cfg.n_nodes) == robot)
+        bits = jnp.where(out[:, None], jnp.uint32(0), bits)
+        cand = prep.valid & (prep.apsp[robot] < INF) & ~out
+        everything = jnp.full(bits.shape[1], 0xFFFFFFFF, jnp.uint32)
+        ch = jax.vmap(lambda k: bitset_cover(k, bits, everything, cand, v, min_gain=2))(
             jax.random.split(key, tries))
-        return ch, prep.apsp, st.node
+        return ch, prep.apsp, robot
 
     for i, f in enumerate(files):
         free, start = load_map(f, cfg)
