@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     except DareError as e:
         print(f"dare-jax: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("dare-jax: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

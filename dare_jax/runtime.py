@@ -1,8 +1,10 @@
-"""Process-level JAX settings: the persistent compilation cache."""
+"""Process-level settings: CPU devices, the persistent compilation cache, stop signals."""
 
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from pathlib import Path
 
 
@@ -62,3 +64,17 @@ def maybe_initialize_distributed() -> bool:
 
     jax.distributed.initialize()
     return True
+
+
+def sigterm_as_interrupt():
+    """Make SIGTERM (``kill``, a scheduler's stop) raise KeyboardInterrupt as Ctrl-C does, so
+    a training loop saves its current step on either. Returns what restores the old handler
+    (a no-op outside the main thread, where signal handlers cannot be set)."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, old)

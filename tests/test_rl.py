@@ -320,7 +320,7 @@ def test_init_sac_targets_are_copies():
 
 # ---- the training loop -----------------------------------------------------------------------
 
-def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
+def test_train_rl_resume_is_exact_and_cli_works(tmp_path, monkeypatch):
     from dare_jax import cli
     from dare_jax.rl.loop import abstract_state, manager, train_rl
     from dare_jax.train import checkpoints as ckpt
@@ -338,11 +338,34 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path):
         train_rl("test", tmp_path / "x", 2, overrides={"bogus": 1}, progress=False)
     res = train_rl("test", cut, 6, seed=3, resume=True, progress=False)
     assert res["step"] == 6 and res["updates"] == 6
+    # Ctrl-C / SIGTERM after iteration 5 (checkpoints every 2) saves iteration 5
+    import dare_jax.rl.loop as rl_loop
+
+    real = rl_loop.make_iteration
+
+    def interrupted_after_5(rc, cfg):
+        it, calls = real(rc, cfg), [0]
+
+        def step(*a):
+            if calls[0] == 5:
+                raise KeyboardInterrupt
+            calls[0] += 1
+            return it(*a)
+        return step
+
+    killed = tmp_path / "killed"
+    with monkeypatch.context() as mp:
+        mp.setattr(rl_loop, "make_iteration", interrupted_after_5)
+        with pytest.raises(KeyboardInterrupt):
+            train_rl("test", killed, 6, seed=3, progress=False)
+    assert manager(killed).latest_step() == 5
+    assert train_rl("test", killed, 6, seed=3, resume=True, progress=False)["step"] == 6
     a = ckpt.restore(manager(full), abstract_state(RC, CFG))
-    b = ckpt.restore(manager(cut), abstract_state(RC, CFG))
-    assert int(a.step) == int(b.step) == 6
-    for x, y in zip(_leaves(a), _leaves(b)):
-        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    for run in (cut, killed):
+        b = ckpt.restore(manager(run), abstract_state(RC, CFG))
+        assert int(a.step) == int(b.step) == 6
+        for x, y in zip(_leaves(a), _leaves(b)):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     assert int(a.replay.size) == min(6 * RC.n_envs * RC.collect_steps, RC.replay_size)
     assert int(a.sac.updates) == 6  # warm-up (4 transitions) is over after the first collection
     cfgj = json.loads((full / "config.json").read_text())

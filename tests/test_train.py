@@ -90,6 +90,39 @@ def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
     assert (tmp_path / "full" / "loss.png").is_file() and any((tmp_path / "full" / "tb").iterdir())
 
 
+def test_interrupt_saves_the_current_step_and_resumes_exactly(tiny_corpus, tmp_path, monkeypatch):
+    """Ctrl-C (or SIGTERM) between checkpoints keeps the steps taken: a checkpoint at the
+    last finished step, from which --resume reaches what an uninterrupted run does."""
+    import dare_jax.train.loop as loop
+
+    class Interrupted(loop.Prefetcher):
+        served = 0
+
+        def __next__(self):
+            if Interrupted.served == 6:  # steps 1..6 done, the last regular checkpoint at 4
+                raise KeyboardInterrupt
+            Interrupted.served += 1
+            return super().__next__()
+
+    full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=8, overrides=FAST,
+                 progress=False)
+    original = loop.Prefetcher
+    monkeypatch.setattr(loop, "Prefetcher", Interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, overrides=FAST, progress=False)
+    from dare_jax.train.checkpoints import load_run_params, manager
+
+    assert manager(tmp_path / "cut", 2).latest_step() == 6
+    monkeypatch.setattr(loop, "Prefetcher", original)
+    res = train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, resume=True,
+                overrides=FAST, progress=False)
+    assert res[0]["step"] == full[0]["step"] == 8
+    _, a, _ = load_run_params(tmp_path / "full", which="latest", ema=False)
+    _, b, _ = load_run_params(tmp_path / "cut", which="latest", ema=False)
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, atol=1e-6)
+
+
 def test_bad_inputs_are_named(tiny_corpus, tmp_path):
     run = tmp_path / "run"
     train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=2, overrides=FAST, progress=False)

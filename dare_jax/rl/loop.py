@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -39,6 +40,7 @@ from dare_jax.rl.collect import EpisodeStats, collect_step, reset_envs
 from dare_jax.rl.config import RLConfig, rl_preset
 from dare_jax.rl.networks import dummy_obs
 from dare_jax.rl.sac import SACState, init_sac, sac_update
+from dare_jax.runtime import sigterm_as_interrupt
 from dare_jax.train import checkpoints as ckpt
 from dare_jax.train.loop import RunLog
 
@@ -218,6 +220,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
     t0 = time.perf_counter()
     last: dict = {}
     prev = _stat_totals(st.stats)
+    restore_sigterm = sigterm_as_interrupt()
     try:
         for i in range(first, end):
             st, m = it(st, pool_free, pool_start)
@@ -247,7 +250,15 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
                                                        for k, v in vals.items()}}), flush=True)
             if done % rc.ckpt_every == 0 or done == end:
                 ckpt.save(mgr, st, {})
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM: keep the iterations since the last checkpoint, then stop
+        done = int(st.step)
+        if done > first and mgr.latest_step() != done:
+            print(f"\ninterrupted: saving iteration {done} (continue with --resume)", file=sys.stderr)
+            ckpt.save(mgr, st, {})
+        raise
     finally:
+        restore_sigterm()
         log.close()
     return {"run": str(out), "step": int(st.step), "env_steps": int(st.env_steps), "updates": int(st.sac.updates),
             "wall_s": round(time.perf_counter() - t0, 1), "last": last}

@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -343,7 +344,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
 
     data_seed = runs[0].seed
     val = fixed_batches(val_r, tc.batch_size, tc.val_batches, 0, n_dev, tc.node_bucket) if val_r else None
-    from dare_jax.runtime import batch_sharding
+    from dare_jax.runtime import batch_sharding, sigterm_as_interrupt
 
     put = device_putter(batch_sharding())
     step_fn = make_train_step(mc, tc)
@@ -383,6 +384,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     acc = []
     step = start
     seen_t = time.perf_counter()
+    restore_sigterm = sigterm_as_interrupt()
     try:
         for step in range(start, end):
             packs, actions = next(feed)
@@ -411,7 +413,16 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
         step = end
         if end > start or not any(m.latest_step() == end for m in mgrs):
             checkpoint(end)
+    except KeyboardInterrupt:
+        # Ctrl-C or SIGTERM: keep the steps taken since the last checkpoint (resuming from
+        # this one is as exact as from any other), then stop as interrupted
+        done = int(np.asarray(states.step).reshape(-1)[0])
+        if done > start and not any(m.latest_step() == done for m in mgrs):
+            print(f"\ninterrupted: saving step {done} (continue with --resume)", file=sys.stderr)
+            checkpoint(done)
+        raise
     finally:
+        restore_sigterm()
         feed.close()
         bar.close()
         for log in logs:
