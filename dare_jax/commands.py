@@ -178,7 +178,9 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
     """Train the DARE policy on a corpus (``--config paper|cpu|test``); resumable with ``--resume``.
 
     ``--init WEIGHTS`` (an exported .npz or a RUN folder) starts from a trained model of the
-    same config: fine-tuning, e.g. on the corpus together with a ``demos --takeover`` one.
+    same config: fine-tuning, e.g. on the corpus together with a ``demos --takeover`` one. A
+    config with more layers (``--set enc_layers=6`` over a 4-layer file) grows the model: the
+    new layers are appended as the identity, so training starts from the file's planner.
 
     ``--set FIELD=VALUE ...`` overrides model or training config fields of the preset (for
     example ``--set prediction=sample augment=true dropout=0``); the run folder records them.

@@ -361,3 +361,49 @@ def test_init_starts_from_trained_weights(tiny_corpus, tmp_path):
     other = export_params(trained, dataclasses.replace(mc, dropout=0.5), TINY, tmp_path / "o.npz")
     with pytest.raises(DareError, match="model config differs"):
         init_from(new_states(mc, tc, TINY, [1], [1e-3]), str(other), mc, TINY)
+
+
+def test_init_grows_a_model_by_identity_layers(tiny_corpus, tmp_path):
+    """``--init`` into a model with more encoder / noise-model layers: the old layers keep
+    their weights, the new ones start as the identity, so the grown model predicts exactly
+    what the file did; removing layers or changing a width is refused."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from dare_jax.model.config import preset
+    from dare_jax.model.export import export_params, load_weights
+    from dare_jax.model.policy import DarePolicy, fresh_params, grow_params
+    from dare_jax.model.graph_batch import as_flat_graph, pack
+    from dare_jax.train.loop import init_from, new_states
+
+    mc, tc = preset("test")
+    trained = fresh_params(mc, TINY, seed=5)
+    npz = export_params(trained, mc, TINY, tmp_path / "w.npz")
+    big = dataclasses.replace(mc, enc_layers=mc.enc_layers + 2, noise_layers=mc.noise_layers + 1)
+    st = init_from(new_states(big, tc, TINY, [1], [1e-3]), str(npz), big, TINY)
+    grown = jax.tree_util.tree_map(lambda x: x[0], st.params)
+    assert f"layer{big.enc_layers - 1}" in grown["encoder"] and f"layer{big.noise_layers - 1}" in grown["noise"]
+    np.testing.assert_array_equal(grown["encoder"]["layer0"]["attn"]["query"]["kernel"],
+                                  trained["encoder"]["layer0"]["attn"]["query"]["kernel"])
+    new = grown["encoder"][f"layer{big.enc_layers - 1}"]
+    assert not np.any(np.asarray(new["ffn"]["fc2"]["kernel"])) and np.any(np.asarray(new["ffn"]["fc1"]["kernel"]))
+    rng = np.random.default_rng(0)
+    to, n = mc.obs_horizon, TINY.n_nodes
+    mask = np.zeros((to, n), bool)
+    mask[:, : n // 2] = True
+    edges = rng.random((to, n, TINY.n_neighbours)) < 0.4
+    g = as_flat_graph(pack(rng.normal(size=(to, n, mc.node_dim)).astype(np.float32), mask, edges,
+                           np.zeros(to, np.int64), TINY))
+    x = jnp.asarray(rng.normal(size=(1, mc.pred_horizon, mc.action_dim)), jnp.float32)
+    k = jnp.array([3])
+    _, file_params, _ = load_weights(npz, TINY)
+    a = DarePolicy(mc).apply({"params": file_params}, g, x, k)
+    b = DarePolicy(big).apply({"params": grown}, g, x, k)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-6)
+    assert float(jnp.abs(a).max()) > 0
+    with pytest.raises(DareError, match="only grow"):
+        grow_params(trained, fresh_params(mc, TINY), big, mc)
+    wide = dataclasses.replace(big, d_model=2 * mc.d_model)
+    with pytest.raises(DareError, match="model config differs.*d_model"):
+        init_from(new_states(wide, tc, TINY, [1], [1e-3]), str(npz), wide, TINY)

@@ -66,6 +66,46 @@ def fresh_params(cfg: ModelConfig, env_cfg, seed: int = 0) -> dict:
     return init_params(cfg, jax.random.key(seed), g)
 
 
+# the residual-branch outputs of each layer: zero, and the layer is the identity
+_RESIDUAL_OUT = {"encoder": ("attn/out", "ffn/fc2"), "noise": ("self_attn/out", "cross_attn/out", "fc2")}
+GROWABLE = {"encoder": "enc_layers", "noise": "noise_layers"}
+
+
+def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig) -> dict:
+    """``params`` of config ``have`` as a model of config ``want``, which may only have more
+    encoder and/or noise-model layers. The new layers are appended after the last trained
+    one with ``fresh``'s weights and their residual outputs zeroed, so each starts as the
+    identity and the grown model computes exactly what ``params`` did (tested)."""
+    from dare_jax.errors import DareError
+
+    diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
+    if diff - set(GROWABLE.values()) or any(getattr(want, f) < getattr(have, f) for f in GROWABLE.values()):
+        raise DareError("can only grow a model by adding encoder / noise-model layers; it differs in "
+                        + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff)))
+    flat_p = dict(jax.tree_util.tree_flatten_with_path(params)[0])
+    flat_f = jax.tree_util.tree_flatten_with_path(fresh)[0]
+    extra = set(flat_p) - {path for path, _ in flat_f}
+    if extra:
+        raise DareError(f"can not grow: the weights have {len(extra)} parameters the model lacks, e.g. "
+                        + "/".join(getattr(k, "key", str(k)) for k in sorted(extra, key=str)[0]))
+    out = []
+    for path, ref in flat_f:
+        keys = [getattr(k, "key", str(k)) for k in path]
+        if path in flat_p:
+            if np.shape(flat_p[path]) != np.shape(ref):
+                raise DareError(f"can not grow: {'/'.join(keys)} has shape {np.shape(flat_p[path])}, "
+                                f"the model wants {np.shape(ref)}")
+            leaf = jnp.asarray(flat_p[path], ref.dtype)
+        else:
+            sub = "/".join(keys[2:-1])
+            if keys[0] not in GROWABLE or not keys[1].startswith("layer") or not (
+                    int(keys[1][5:]) >= getattr(have, GROWABLE[keys[0]])):
+                raise DareError(f"can not grow: {'/'.join(keys)} is missing from the weights")
+            leaf = jnp.zeros_like(ref) if sub in _RESIDUAL_OUT[keys[0]] else ref
+        out.append(leaf)
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(fresh), out)
+
+
 def count_params(params) -> int:
     return int(sum(np.prod(p.shape) for p in jax.tree_util.tree_leaves(params)))
 

@@ -91,19 +91,28 @@ def new_states(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig, seeds: list[int
 
 
 def init_from(states: TrainState, weights: str, mc: ModelConfig, cfg: EnvConfig) -> TrainState:
-    """``states`` with params and EMA replaced by the weights of ``weights`` (every run)."""
+    """``states`` with params and EMA replaced by the weights of ``weights`` (every run).
+    A model with more encoder / noise-model layers than ``weights`` is grown: the new layers
+    start as the identity (``grow_params``), so training starts from the file's function."""
     from dare_jax.model.export import load_weights
+    from dare_jax.model.policy import grow_params
 
     mc_w, params, _ = load_weights(weights, cfg)
-    if mc_w.to_dict() != mc.to_dict():
-        diff = ", ".join(f"{k}: {v} -> {mc.to_dict().get(k)}" for k, v in mc_w.to_dict().items()
-                         if mc.to_dict().get(k) != v)
-        raise DareError(f"--init {weights}: its model config differs from this run's ({diff})")
     if mc.coord_scale != 1.0 and not Path(weights).is_dir():
         raise DareError(f"--init {weights}: an exported file has coord_scale folded into its weights; "
                         f"initialise from the RUN folder instead")
-    have = jax.tree_util.tree_structure(run_index(states, 0).params)
-    if jax.tree_util.tree_structure(params) != have:
+    fresh = run_index(states, 0).params
+    if mc_w.to_dict() != mc.to_dict():
+        diff = {k: v for k, v in mc_w.to_dict().items() if mc.to_dict().get(k) != v}
+        try:
+            params = grow_params(params, fresh, mc_w, mc)
+        except DareError as e:
+            raise DareError(f"--init {weights}: its model config differs from this run's ("
+                            + ", ".join(f"{k}: {v} -> {mc.to_dict().get(k)}" for k, v in diff.items())
+                            + f"); {e}") from None
+        print(f"--init {weights}: grown " + ", ".join(f"{k} {v} -> {getattr(mc, k)}" for k, v in diff.items())
+              + " (the new layers start as the identity)", flush=True)
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(fresh):
         raise DareError(f"--init {weights}: its parameter tree does not match this model's")
     stacked = jax.tree_util.tree_map(lambda x, ref: jnp.broadcast_to(jnp.asarray(x, ref.dtype), ref.shape),
                                      params, states.params)
