@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
 
@@ -78,3 +80,23 @@ def sigterm_as_interrupt():
 
     old = signal.signal(signal.SIGTERM, handler)
     return lambda: signal.signal(signal.SIGTERM, old)
+
+
+@contextlib.contextmanager
+def interrupts_held(what: str):
+    """While an interrupted run writes its last checkpoint: a second Ctrl-C or SIGTERM prints
+    that the save is under way instead of aborting it (which would lose the steps since the
+    previous checkpoint). Main thread only; the old handlers come back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        print(f"still saving {what}; it stops when that is written", file=sys.stderr, flush=True)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -92,7 +93,8 @@ def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path):
 
 def test_interrupt_saves_the_current_step_and_resumes_exactly(tiny_corpus, tmp_path, monkeypatch):
     """Ctrl-C (or SIGTERM) between checkpoints keeps the steps taken: a checkpoint at the
-    last finished step, from which --resume reaches what an uninterrupted run does."""
+    last finished step (a second Ctrl-C while it is written does not abort it), from which
+    --resume reaches what an uninterrupted run does."""
     import dare_jax.train.loop as loop
 
     class Interrupted(loop.Prefetcher):
@@ -104,16 +106,26 @@ def test_interrupt_saves_the_current_step_and_resumes_exactly(tiny_corpus, tmp_p
             Interrupted.served += 1
             return super().__next__()
 
+    real_save = loop.ckpt.save
+
+    def save_under_fire(mgr, state, metrics):
+        if int(np.asarray(state.step).reshape(-1)[0]) == 6:  # the interrupt's checkpoint:
+            os.kill(os.getpid(), signal.SIGINT)  # an impatient second Ctrl-C while it is written
+        return real_save(mgr, state, metrics)
+
     full = train("test", [tiny_corpus], [RunSpec(tmp_path / "full", 0, 1e-3)], steps=8, overrides=FAST,
                  progress=False)
     original = loop.Prefetcher
     monkeypatch.setattr(loop, "Prefetcher", Interrupted)
+    monkeypatch.setattr(loop.ckpt, "save", save_under_fire)
     with pytest.raises(KeyboardInterrupt):
         train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, overrides=FAST, progress=False)
     from dare_jax.train.checkpoints import load_run_params, manager
 
     assert manager(tmp_path / "cut", 2).latest_step() == 6
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
     monkeypatch.setattr(loop, "Prefetcher", original)
+    monkeypatch.setattr(loop.ckpt, "save", real_save)
     res = train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=8, resume=True,
                 overrides=FAST, progress=False)
     assert res[0]["step"] == full[0]["step"] == 8

@@ -40,7 +40,7 @@ from dare_jax.rl.collect import EpisodeStats, collect_step, reset_envs
 from dare_jax.rl.config import RLConfig, rl_preset
 from dare_jax.rl.networks import dummy_obs
 from dare_jax.rl.sac import SACState, init_sac, sac_update
-from dare_jax.runtime import sigterm_as_interrupt
+from dare_jax.runtime import interrupts_held, sigterm_as_interrupt
 from dare_jax.train import checkpoints as ckpt
 from dare_jax.train.loop import RunLog
 
@@ -255,7 +255,8 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
         done = int(st.step)
         if done > first and mgr.latest_step() != done:
             print(f"\ninterrupted: saving iteration {done} (continue with --resume)", file=sys.stderr)
-            ckpt.save(mgr, st, {})
+            with interrupts_held(f"iteration {done}"):
+                ckpt.save(mgr, st, {})
         raise
     finally:
         restore_sigterm()

@@ -353,7 +353,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
 
     data_seed = runs[0].seed
     val = fixed_batches(val_r, tc.batch_size, tc.val_batches, 0, n_dev, tc.node_bucket) if val_r else None
-    from dare_jax.runtime import batch_sharding, sigterm_as_interrupt
+    from dare_jax.runtime import batch_sharding, interrupts_held, sigterm_as_interrupt
 
     put = device_putter(batch_sharding())
     step_fn = make_train_step(mc, tc)
@@ -428,7 +428,8 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
         done = int(np.asarray(states.step).reshape(-1)[0])
         if done > start and not any(m.latest_step() == done for m in mgrs):
             print(f"\ninterrupted: saving step {done} (continue with --resume)", file=sys.stderr)
-            checkpoint(done)
+            with interrupts_held(f"step {done}"):
+                checkpoint(done)
         raise
     finally:
         restore_sigterm()
