@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dare_jax.errors import DareError
 from dare_jax.model.config import ModelConfig
 from dare_jax.model.encoder import GraphEncoder
 from dare_jax.model.graph_batch import FlatGraph
@@ -68,7 +69,7 @@ def fresh_params(cfg: ModelConfig, env_cfg, seed: int = 0) -> dict:
 
 # the residual-branch outputs of each layer: zero, and the layer is the identity
 _RESIDUAL_OUT = {"encoder": ("attn/out", "ffn/fc2"), "noise": ("self_attn/out", "cross_attn/out", "fc2")}
-GROWABLE = {"encoder": "enc_layers", "noise": "noise_layers"}
+_GROWABLE = {"encoder": "enc_layers", "noise": "noise_layers"}
 
 
 def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig) -> dict:
@@ -76,10 +77,8 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
     encoder and/or noise-model layers. The new layers are appended after the last trained
     one with ``fresh``'s weights and their residual outputs zeroed, so each starts as the
     identity and the grown model computes exactly what ``params`` did (tested)."""
-    from dare_jax.errors import DareError
-
     diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
-    if diff - set(GROWABLE.values()) or any(getattr(want, f) < getattr(have, f) for f in GROWABLE.values()):
+    if diff - set(_GROWABLE.values()) or any(getattr(want, f) < getattr(have, f) for f in _GROWABLE.values()):
         raise DareError("can only grow a model by adding encoder / noise-model layers; it differs in "
                         + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff)))
     flat_p = dict(jax.tree_util.tree_flatten_with_path(params)[0])
@@ -98,8 +97,8 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
             leaf = jnp.asarray(flat_p[path], ref.dtype)
         else:
             sub = "/".join(keys[2:-1])
-            if keys[0] not in GROWABLE or not keys[1].startswith("layer") or not (
-                    int(keys[1][5:]) >= getattr(have, GROWABLE[keys[0]])):
+            if keys[0] not in _GROWABLE or not keys[1].startswith("layer") or not (
+                    int(keys[1][5:]) >= getattr(have, _GROWABLE[keys[0]])):
                 raise DareError(f"can not grow: {'/'.join(keys)} is missing from the weights")
             leaf = jnp.zeros_like(ref) if sub in _RESIDUAL_OUT[keys[0]] else ref
         out.append(leaf)
