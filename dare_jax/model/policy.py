@@ -79,7 +79,7 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
     identity and the grown model computes exactly what ``params`` did (tested)."""
     diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
     if diff - set(_GROWABLE.values()) or any(getattr(want, f) < getattr(have, f) for f in _GROWABLE.values()):
-        raise DareError("can only grow a model by adding encoder / noise-model layers; it differs in "
+        raise DareError("can only grow a model by adding encoder / noise-model layers, not by "
                         + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff)))
     flat_p = dict(jax.tree_util.tree_flatten_with_path(params)[0])
     flat_f = jax.tree_util.tree_flatten_with_path(fresh)[0]

@@ -103,14 +103,12 @@ def init_from(states: TrainState, weights: str, mc: ModelConfig, cfg: EnvConfig)
                         f"initialise from the RUN folder instead")
     fresh = run_index(states, 0).params
     if mc_w.to_dict() != mc.to_dict():
-        diff = {k: v for k, v in mc_w.to_dict().items() if mc.to_dict().get(k) != v}
         try:
             params = grow_params(params, fresh, mc_w, mc)
         except DareError as e:
-            raise DareError(f"--init {weights}: its model config differs from this run's ("
-                            + ", ".join(f"{k}: {v} -> {mc.to_dict().get(k)}" for k, v in diff.items())
-                            + f"); {e}") from None
-        print(f"--init {weights}: grown " + ", ".join(f"{k} {v} -> {getattr(mc, k)}" for k, v in diff.items())
+            raise DareError(f"--init {weights}: its model config differs from this run's; {e}") from None
+        print(f"--init {weights}: grown " + ", ".join(f"{k} {v} -> {getattr(mc, k)}" for k, v in mc_w.to_dict().items()
+                                                     if getattr(mc, k) != v)
               + " (the new layers start as the identity)", flush=True)
     if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(fresh):
         raise DareError(f"--init {weights}: its parameter tree does not match this model's")
