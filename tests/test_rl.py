@@ -284,6 +284,32 @@ def test_target_copy_exactly_every_target_every_updates(pool):
         prev_target = tgt
 
 
+def test_update_is_the_same_on_every_node_layout(pool):
+    """The SAC update picks its layout once (smallest packed one that holds obs and
+    next_obs, else the lattice): every choice gives the lattice layout's update."""
+    from dare_jax.rl.networks import layout_index, pack_layouts
+
+    sac, batch = _batch_of_transitions(pool)
+    both = [batch["obs"], batch["next_obs"]]
+    need = max(int(np.asarray(o["valid"]).sum()) for o in both)
+    b = RC.batch_size
+    # a first layout too small for the batch, its double big enough
+    rows = next(r for r in range(1, 64) if layout_index(both, CFG, pack_layouts(r, 2, CFG)) == 1)
+    assert need > b * rows
+    cases = {"lattice": (0, 1, None), "first layout": (need, 1, 0), "second layout": (rows, 2, 1),
+             "fallback": (rows, 1, 1)}  # (pack_rows, pack_levels, expected layout index)
+    want_sac, want_m = make_update(dataclasses.replace(RC, pack_rows=0), CFG)(sac, batch)
+    for name, (r, lev, idx) in cases.items():
+        rc = dataclasses.replace(RC, pack_rows=r, pack_levels=lev)
+        if idx is not None:
+            assert int(layout_index(both, CFG, pack_layouts(r, lev, CFG))) == idx, name
+        got_sac, got_m = make_update(rc, CFG)(sac, batch)
+        for k in want_m:
+            np.testing.assert_allclose(float(got_m[k]), float(want_m[k]), rtol=1e-4, atol=1e-5, err_msg=f"{name} {k}")
+        for a, w in zip(_leaves(got_sac.policy) + _leaves(got_sac.q), _leaves(want_sac.policy) + _leaves(want_sac.q)):
+            np.testing.assert_allclose(a, w, rtol=1e-4, atol=1e-5, err_msg=name)
+
+
 def test_alpha_moves_toward_the_target_entropy(pool):
     sac, batch = _batch_of_transitions(pool)
     la0 = float(sac.log_alpha)

@@ -53,9 +53,11 @@ class RLConfig(JsonConfig):
     warmup: int = 2000
     allow_stay: bool = False  # the self edge as an action (a zero-length hop; only when no other edge)
     # speed only (same function): the networks see a batch's valid nodes packed into
-    # batch x pack_rows rows, not every lattice slot; a batch with more nodes falls back to
-    # the lattice layout (rl.networks._apply); 0 = always the lattice layout
-    pack_rows: int = 192
+    # batch x pack_rows rows, not every lattice slot; a batch with more nodes tries
+    # pack_rows x 2, x 4, ... (pack_levels layouts in all), then the lattice layout
+    # (rl.networks.switch_layout); pack_rows 0 = always the lattice layout
+    pack_rows: int = 64
+    pack_levels: int = 3
     # reward (see the module docstring)
     hop_scale_m: float = 16.0
     frontier_scale: float = 50.0
@@ -74,6 +76,8 @@ class RLConfig(JsonConfig):
                      "n_envs", "collect_steps", "map_cells", "max_steps", "max_frontiers", "log_every", "ckpt_every"):
             if getattr(self, name) <= 0:
                 raise DareError(f"RLConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.pack_levels <= 0:
+            raise DareError(f"RLConfig.pack_levels must be positive, got {self.pack_levels}")
         if self.pack_rows < 0:
             raise DareError(f"RLConfig.pack_rows must be >= 0 (0 = lattice layout), got {self.pack_rows}")
         if self.d_model % self.enc_heads:

@@ -166,7 +166,7 @@ def _resolve_config(config: str, overrides: dict | None) -> RLConfig:
     return rc
 
 
-SPEED_FIELDS = ("pack_rows",)  # RL config fields that change speed, not the function
+SPEED_FIELDS = ("pack_rows", "pack_levels")  # RL config fields that change speed, not the function
 
 
 def _identity(key: str, value):

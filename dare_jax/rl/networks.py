@@ -185,36 +185,85 @@ def packed_inputs(obs: dict, cfg: EnvConfig, allow_stay: bool, capacity: int):
     return g, nbr, mask, fits
 
 
+def pack_layouts(rows_per_graph: int, levels: int, cfg: EnvConfig) -> tuple[int, ...]:
+    """Rows per graph of the packed layouts a batch is tried in, smallest first:
+    ``rows_per_graph`` x 1, 2, 4, ... (``levels`` of them, each below the lattice layout's
+    rows); () when ``rows_per_graph`` is 0 (always the lattice layout)."""
+    if rows_per_graph <= 0:
+        return ()
+    lattice_rows = -(-cfg.n_nodes // band_block(cfg)) * band_block(cfg)
+    out = [rows_per_graph * 2 ** i for i in range(max(levels, 1))]
+    return tuple(r for r in out if r < lattice_rows) or (rows_per_graph,)
+
+
+def layout_index(batches: list[dict], cfg: EnvConfig, layouts: tuple[int, ...]) -> jax.Array:
+    """int32: the first of ``layouts`` whose packed capacity holds each of ``batches``'s
+    nodes (every batch [B, ...] of compact graphs), ``len(layouts)`` (the lattice layout)
+    when none does."""
+    idx = jnp.int32(len(layouts))
+    for i in reversed(range(len(layouts))):
+        fits = jnp.all(jnp.stack([o["valid"].sum() <= batch_capacity(o["robot"].shape[0], layouts[i], cfg)
+                                  for o in batches]))
+        idx = jnp.where(fits, jnp.int32(i), idx)
+    return idx
+
+
+def switch_layout(make, batches: list[dict], cfg: EnvConfig, layouts: tuple[int, ...], *operands):
+    """``make(rows)(*operands)`` for the smallest layout of ``layouts`` that holds all of
+    ``batches`` (``rows`` = 0: the lattice layout), chosen by one ``lax.switch``, so only
+    that branch runs. Deciding once for a whole computation (e.g. an SAC update, gradients
+    included) keeps the other layouts out of its gradients."""
+    if not layouts:
+        return make(0)(*operands)
+    branches = [make(r) for r in layouts] + [make(0)]
+    return jax.lax.switch(layout_index(batches, cfg, layouts), branches, *operands)
+
+
 def _apply(fn, obs: dict, cfg: EnvConfig, allow_stay: bool, rows_per_graph: int):
-    """``fn(g, nbr, mask)`` on the packed batch when ``rows_per_graph`` > 0 and the batch fits
-    its capacity, else (or when 0) on the lattice layout; one ``lax.cond`` on the whole batch."""
-    def lattice(obs):
+    """``fn(g, nbr, mask)`` on the packed batch of ``rows_per_graph`` rows a graph (which
+    must hold the batch: ``switch_layout`` chooses), or on the lattice layout when 0."""
+    if rows_per_graph <= 0:
         g, nbr, mask = stacked_inputs(obs, cfg, allow_stay)
         return fn(g, nbr, mask)
-
-    if rows_per_graph <= 0:
-        return lattice(obs)
     b = obs["robot"].shape[0]
-    g, nbr, mask, fits = packed_inputs(obs, cfg, allow_stay, batch_capacity(b, rows_per_graph, cfg))
-    return jax.lax.cond(fits, lambda o: fn(g, nbr, mask), lattice, obs)
+    g, nbr, mask, _ = packed_inputs(obs, cfg, allow_stay, batch_capacity(b, rows_per_graph, cfg))
+    return fn(g, nbr, mask)
 
 
-def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict, rows_per_graph: int = 0):
+def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict, rows_per_graph=0,
+                fixed: bool = False):
     """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...].
-    ``rows_per_graph`` > 0 packs the batch's valid nodes (see ``_apply``)."""
-    def fn(g, nbr, mask):
-        return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+    ``rows_per_graph``: 0 = the lattice layout; an int > 0 packs the batch's valid nodes at
+    that many rows a graph, falling back to the lattice layout when they do not fit; a
+    tuple = the layouts of ``switch_layout`` (``pack_layouts``). ``fixed``: the int is the
+    layout, no fallback (the caller chose it with ``switch_layout``; the batch must fit)."""
+    def make(rows):
+        def fn(g, nbr, mask):
+            return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+        return lambda o: _apply(fn, o, cfg, allow_stay, rows)
 
-    return _apply(fn, obs, cfg, allow_stay, rows_per_graph)
+    if fixed:
+        return make(int(rows_per_graph))(obs)
+    return switch_layout(make, [obs], cfg, _layouts(rows_per_graph), obs)
 
 
-def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict, rows_per_graph: int = 0):
+def twin_q(mc: ModelConfig, cfg: EnvConfig, params, obs: dict, rows_per_graph=0, fixed: bool = False):
     """(Q1, Q2) [B, K] of a batch of compact graphs (values of actions off the mask are
-    arbitrary: every consumer masks them)."""
-    def fn(g, nbr, mask):
-        return TwinQ(mc).apply({"params": params}, g, nbr)
+    arbitrary: every consumer masks them); ``rows_per_graph``, ``fixed`` as in ``policy_logp``."""
+    def make(rows):
+        def fn(g, nbr, mask):
+            return TwinQ(mc).apply({"params": params}, g, nbr)
+        return lambda o: _apply(fn, o, cfg, True, rows)
 
-    return _apply(fn, obs, cfg, True, rows_per_graph)
+    if fixed:
+        return make(int(rows_per_graph))(obs)
+    return switch_layout(make, [obs], cfg, _layouts(rows_per_graph), obs)
+
+
+def _layouts(rows_per_graph) -> tuple[int, ...]:
+    if isinstance(rows_per_graph, tuple):
+        return rows_per_graph
+    return (int(rows_per_graph),) if rows_per_graph > 0 else ()
 
 
 def init_networks(mc: ModelConfig, cfg: EnvConfig, key: jax.Array, obs: dict) -> tuple[dict, dict]:

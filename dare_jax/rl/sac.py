@@ -26,7 +26,7 @@ from flax import struct
 
 from dare_jax.config import EnvConfig
 from dare_jax.rl.config import RLConfig
-from dare_jax.rl.networks import init_networks, policy_logp, twin_q
+from dare_jax.rl.networks import init_networks, pack_layouts, policy_logp, switch_layout, twin_q
 
 
 @struct.dataclass
@@ -65,23 +65,34 @@ def _pick(x, a):
 
 
 def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
-    """One update on ``batch`` = {obs, action int32[B], reward float32[B], next_obs, done bool[B]}."""
+    """One update on ``batch`` = {obs, action int32[B], reward float32[B], next_obs, done bool[B]}.
+
+    The node layout (the smallest packed one of ``pack_layouts(rc.pack_rows, rc.pack_levels)`` that holds both ``obs``
+    and ``next_obs``, else the lattice layout) is chosen once for the whole update, so the
+    gradients hold only the layout that runs (a fallback inside each network call made
+    the update 1.5x slower: its gradients carried the lattice layout's residuals too)."""
+    layouts = pack_layouts(rc.pack_rows, rc.pack_levels, cfg)
+    return switch_layout(lambda rows: functools.partial(_sac_update, rc, cfg, rows=rows),
+                         [batch["obs"], batch["next_obs"]], cfg, layouts, st, batch)
+
+
+def _sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict, rows: int):
+    """``sac_update`` with the networks on one layout (``rows`` a graph; 0 = lattice)."""
     mc = rc.model_config()
     tx_p, tx_q, tx_a = optimisers(rc)
     alpha = jnp.exp(st.log_alpha)
     target_entropy = rc.target_entropy(cfg)
 
     # critic target (no gradient)
-    rows = rc.pack_rows
-    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"], rows)
+    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"], rows, fixed=True)
     next_p = jnp.where(next_mask, jnp.exp(next_logp), 0.0)
-    tq1, tq2 = twin_q(mc, cfg, st.q_target, batch["next_obs"], rows)
+    tq1, tq2 = twin_q(mc, cfg, st.q_target, batch["next_obs"], rows, fixed=True)
     soft = jnp.where(next_mask, jnp.minimum(tq1, tq2) - alpha * next_logp, 0.0)
     value = (next_p * soft).sum(-1)
     y = jax.lax.stop_gradient(batch["reward"] + rc.gamma * (1.0 - batch["done"].astype(jnp.float32)) * value)
 
     def q_loss_fn(qp):
-        q1, q2 = twin_q(mc, cfg, qp, batch["obs"], rows)
+        q1, q2 = twin_q(mc, cfg, qp, batch["obs"], rows, fixed=True)
         a = batch["action"]
         return jnp.mean((_pick(q1, a) - y) ** 2) + jnp.mean((_pick(q2, a) - y) ** 2), (q1, q2)
 
@@ -89,7 +100,7 @@ def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
     qmin = jax.lax.stop_gradient(jnp.minimum(q1, q2))
 
     def pi_loss_fn(pp):
-        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"], rows)
+        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"], rows, fixed=True)
         p = jnp.where(mask, jnp.exp(logp), 0.0)
         loss = (p * jnp.where(mask, alpha * logp - qmin, 0.0)).sum(-1).mean()
         entropy = -(p * jnp.where(mask, logp, 0.0)).sum(-1)
