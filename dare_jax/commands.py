@@ -309,7 +309,7 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map_spec: A
 
 
 def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, maps: str | None = None,
-             resume: bool = False, stop_at: int | None = None, set: tuple[str, ...] = ()) -> None:
+             skip_maps: int = 0, resume: bool = False, stop_at: int | None = None, set: tuple[str, ...] = ()) -> None:
     """Train the ARiADNE baseline (discrete SAC, ``--config paper|cpu|test``); resumable with ``--resume``.
 
     ``--steps`` counts iterations (each: every environment hops ``collect_steps`` times, then
@@ -321,7 +321,7 @@ def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, m
     _setup_jax()
     from dare_jax.rl.loop import train_rl as run
 
-    res = run(config, out, steps, seed=seed, maps=maps, resume=resume, stop_at=stop_at,
+    res = run(config, out, steps, seed=seed, maps=maps, skip_maps=skip_maps, resume=resume, stop_at=stop_at,
               overrides=parse_overrides(set), progress=True)
     print(json.dumps(res))
 

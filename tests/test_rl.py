@@ -404,8 +404,15 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path, monkeypatch):
     assert steps == [2, 3, 4, 6], steps
     # the command line, and the planner loading the run's weights
     assert cli.main(["train-rl", "--out", str(tmp_path / "cli"), "--config", "test", "--steps", "2",
-                     "--seed", "3"]) == 0
+                     "--seed", "3", "--skip-maps", "1"]) == 0  # the evaluation maps can stay out
     assert (tmp_path / "cli" / "metrics.jsonl").is_file()
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["skip_maps"] == 1
+    with pytest.raises(DareError, match="another skip_maps"):
+        train_rl("test", tmp_path / "cli", 4, seed=3, resume=True, progress=False)
+    with pytest.raises(DareError, match="leaves none of the 4 maps"):
+        train_rl("test", tmp_path / "y", 2, skip_maps=4, progress=False)
+    assert cli.main(["export-rl", str(tmp_path / "cli"), "--out", str(tmp_path / "cli.npz")]) == 0
+    assert "--skip-maps 1 " in (tmp_path / "cli.md").read_text()
     from dare_jax.planners import get_planner
 
     pl = get_planner("ariadne", CFG, weights=str(full))

@@ -104,6 +104,9 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         return float(np.mean(v)) if v else float("nan")
 
     sets = _overrides(raw)
+    n_skip = int(raw.get("skip_maps", 0))
+    skip = f", after the first {n_skip} in string order" if n_skip else ""
+    skip_flag = f" --skip-maps {n_skip}" if n_skip else ""
     lines = [
         f"# ARiADNE weights: `{weights.name}`", "",
         f"Exported from `{run}` at iteration {meta['iterations']} (the SAC policy; greedy at test time).", "",
@@ -111,7 +114,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| config | `{raw.get('preset')}` preset: d {rc['d_model']} encoder x {rc['enc_layers']} layers, "
         f"{rc['n_envs']} environments x {rc['collect_steps']} hops, {rc['updates']} update(s) per iteration, "
         f"batch {rc['batch_size']}, replay {rc['replay_size']}, lr {rc['lr']} |",
-        f"| training maps | {raw.get('maps')} ({rc['map_cells']} x {rc['map_cells']} cells, cap {rc['max_steps']} hops) |",
+        f"| training maps | {raw.get('maps')}{skip} ({rc['map_cells']} x {rc['map_cells']} cells, cap {rc['max_steps']} hops) |",
         f"| iterations | {meta['iterations']} |",
         f"| environment steps | {meta.get('env_steps')} ({n_ep} episodes ended) |",
         f"| SAC updates | {meta.get('updates')} |",
@@ -123,7 +126,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"distance {mean('episode_distance_m'):.1f} m per finished episode, log alpha {mean('log_alpha'):.2f} |",
         "", "## Reproduce", "", "```bash",
         f"dare-jax train-rl --out {run} --config {raw.get('preset')} --steps {meta['iterations']} "
-        f"--seed {raw.get('seed')} --maps {raw.get('maps')}{sets}  # add --resume after a stop",
+        f"--seed {raw.get('seed')} --maps {raw.get('maps')}{skip_flag}{sets}  # add --resume after a stop",
         f"dare-jax export-rl {run} --out {weights}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))

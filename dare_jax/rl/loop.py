@@ -178,22 +178,28 @@ def _identity(key: str, value):
 
 
 def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None = None, resume: bool = False,
-             stop_at: int | None = None, overrides: dict | None = None, progress: bool = True) -> dict:
-    """Train ARiADNE for ``steps`` iterations (``stop_at``: end this session at that iteration)."""
+             stop_at: int | None = None, overrides: dict | None = None, progress: bool = True,
+             skip_maps: int = 0) -> dict:
+    """Train ARiADNE for ``steps`` iterations (``stop_at``: end this session at that iteration)
+    on the maps of ``maps`` after its first ``skip_maps`` (string order)."""
     from dare_jax.maps.sources import resolve_maps
 
     if steps <= 0:
         raise DareError(f"--steps must be positive, got {steps}")
+    if skip_maps < 0:
+        raise DareError(f"--skip-maps must be >= 0, got {skip_maps}")
     rc = _resolve_config(config, overrides)
     cfg = rc.env_config()
     maps = maps or rc.maps
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    want = {"kind": "ariadne", "preset": config, "rl": rc.to_dict(), "env": cfg.to_dict(), "maps": maps, "seed": seed}
+    want = {"kind": "ariadne", "preset": config, "rl": rc.to_dict(), "env": cfg.to_dict(), "maps": maps,
+            "skip_maps": skip_maps, "seed": seed}
     f = out / CONFIG_FILE
     if f.is_file():
         have = json.loads(f.read_text())
-        for key in ("kind", "rl", "env", "maps", "seed"):
+        have.setdefault("skip_maps", 0)  # runs from before --skip-maps used every map
+        for key in ("kind", "rl", "env", "maps", "skip_maps", "seed"):
             if _identity(key, have.get(key)) != _identity(key, want[key]):
                 raise DareError(f"{out} holds a run with another {key} ({have.get(key)} vs {want[key]}); "
                                 f"choose another RUN folder")
@@ -204,7 +210,10 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
     else:
         f.write_text(json.dumps(want, indent=2))
 
-    _, free, start = resolve_maps(maps, cfg)
+    names, free, start = resolve_maps(maps, cfg)
+    if skip_maps >= len(names):
+        raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
+    free, start = free[skip_maps:], start[skip_maps:]
     pool_free, pool_start = jnp.asarray(free), jnp.asarray(start, jnp.int32)
     mgr = manager(out)
     if resume and mgr.latest_step() is not None:
