@@ -287,7 +287,7 @@ def test_target_copy_exactly_every_target_every_updates(pool):
 def test_update_is_the_same_on_every_node_layout(pool):
     """The SAC update picks its layout once (smallest packed one that holds obs and
     next_obs, else the lattice): every choice gives the lattice layout's update."""
-    from dare_jax.rl.networks import layout_index, pack_layouts
+    from dare_jax.rl.networks import lattice_rows, layout_index, pack_layouts
 
     sac, batch = _batch_of_transitions(pool)
     both = [batch["obs"], batch["next_obs"]]
@@ -304,7 +304,10 @@ def test_update_is_the_same_on_every_node_layout(pool):
         if idx is not None:
             assert int(layout_index(both, CFG, pack_layouts(r, lev, CFG))) == idx, name
         got_sac, got_m = make_update(rc, CFG)(sac, batch)
-        for k in want_m:
+        lay = pack_layouts(r, lev, CFG)
+        want_rows = lattice_rows(CFG) if idx is None or idx == len(lay) else lay[idx]
+        assert float(got_m["rows_per_graph"]) == want_rows, name  # logged: the layout that ran
+        for k in set(want_m) - {"rows_per_graph"}:
             np.testing.assert_allclose(float(got_m[k]), float(want_m[k]), rtol=1e-4, atol=1e-5, err_msg=f"{name} {k}")
         for a, w in zip(_leaves(got_sac.policy) + _leaves(got_sac.q), _leaves(want_sac.policy) + _leaves(want_sac.q)):
             np.testing.assert_allclose(a, w, rtol=1e-4, atol=1e-5, err_msg=name)

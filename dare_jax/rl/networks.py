@@ -191,9 +191,13 @@ def pack_layouts(rows_per_graph: int, levels: int, cfg: EnvConfig) -> tuple[int,
     rows); () when ``rows_per_graph`` is 0 (always the lattice layout)."""
     if rows_per_graph <= 0:
         return ()
-    lattice_rows = -(-cfg.n_nodes // band_block(cfg)) * band_block(cfg)
     out = [rows_per_graph * 2 ** i for i in range(max(levels, 1))]
-    return tuple(r for r in out if r < lattice_rows) or (rows_per_graph,)
+    return tuple(r for r in out if r < lattice_rows(cfg)) or (rows_per_graph,)
+
+
+def lattice_rows(cfg: EnvConfig) -> int:
+    """Rows a graph in the lattice layout (the N slots padded to the attention block)."""
+    return -(-cfg.n_nodes // band_block(cfg)) * band_block(cfg)
 
 
 def layout_index(batches: list[dict], cfg: EnvConfig, layouts: tuple[int, ...]) -> jax.Array:

@@ -26,7 +26,8 @@ from flax import struct
 
 from dare_jax.config import EnvConfig
 from dare_jax.rl.config import RLConfig
-from dare_jax.rl.networks import init_networks, pack_layouts, policy_logp, switch_layout, twin_q
+from dare_jax.rl.networks import (init_networks, lattice_rows, layout_index, pack_layouts, policy_logp,
+                                  switch_layout, twin_q)
 
 
 @struct.dataclass
@@ -72,8 +73,13 @@ def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
     gradients hold only the layout that runs (a fallback inside each network call made
     the update 1.5x slower: its gradients carried the lattice layout's residuals too)."""
     layouts = pack_layouts(rc.pack_rows, rc.pack_levels, cfg)
-    return switch_layout(lambda rows: functools.partial(_sac_update, rc, cfg, rows=rows),
-                         [batch["obs"], batch["next_obs"]], cfg, layouts, st, batch)
+    both = [batch["obs"], batch["next_obs"]]
+    st, metrics = switch_layout(lambda rows: functools.partial(_sac_update, rc, cfg, rows=rows), both, cfg, layouts,
+                                st, batch)
+    # the rows a graph of the layout that ran (the lattice layout's when none held the batch)
+    table = jnp.asarray(layouts + (lattice_rows(cfg),), jnp.float32)
+    metrics["rows_per_graph"] = table[layout_index(both, cfg, layouts)] if layouts else table[0]
+    return st, metrics
 
 
 def _sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict, rows: int):
