@@ -104,6 +104,27 @@ def test_policy_masks_non_edges(stepped):
     np.testing.assert_array_equal(np.asarray(mask2), edges)
 
 
+def test_centred_pointer_ignores_a_common_shift_of_the_scores():
+    """ARiADNE's 10 tanh clip saturates under a common shift of the scores (every logit at
+    -10: a uniform policy with no gradient, what training fell into); centred scores are
+    immune to it, and files from before the field keep the uncentred pointer."""
+    from dare_jax.rl.config import RLConfig
+    from dare_jax.rl.networks import pointer_logp
+
+    score = jax.random.normal(jax.random.key(0), (3, 8))
+    mask = jnp.asarray(np.arange(8)[None] < np.array([[8], [5], [2]]))
+    for c in (-13.0, 20.0):
+        np.testing.assert_allclose(np.asarray(pointer_logp(score + c, mask, True)),
+                                   np.asarray(pointer_logp(score, mask, True)), atol=1e-5)
+        flat = np.asarray(pointer_logp(score + c, mask, False))
+        np.testing.assert_allclose(np.exp(flat)[np.asarray(mask)],
+                                   np.repeat(1 / np.array([8, 5, 2]), [8, 5, 2]), atol=1e-4)
+    g = jax.grad(lambda s: pointer_logp(s, mask, False)[:, 0].sum())(score - 13.0)
+    assert float(jnp.abs(g).max()) < 1e-6  # saturated: nothing to learn from
+    assert not RLConfig.from_dict({k: v for k, v in RC.to_dict().items() if k != "pointer_centre"}).pointer_centre
+    assert all(rl_preset(n).pointer_centre for n in ("paper", "cpu", "test"))
+
+
 def test_stacked_batch_equals_graph_by_graph(stepped):
     """policy_logp / twin_q encode the batch as one flat graph: the same numbers as each
     graph on its own under vmap."""

@@ -19,7 +19,7 @@ from dare_jax.planners.base import PLAN_LEN, Planner, no_state
 
 
 @functools.lru_cache(maxsize=None)
-def make_ariadne(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool = False) -> Planner:
+def make_ariadne(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool = False, centre: bool = False) -> Planner:
     """The greedy ARiADNE planner for an encoder config (weights via ``Planner.with_params``)."""
     from dare_jax.rl.networks import PolicyNet, compact_obs, net_inputs
 
@@ -28,7 +28,7 @@ def make_ariadne(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool = False) -> P
 
     def act(ps, state, params):
         g, nbr, mask = net_inputs(compact_obs(state.graph), cfg, allow_stay)
-        logp = PolicyNet(mc).apply({"params": params}, g, nbr, mask)
+        logp = PolicyNet(mc, centre).apply({"params": params}, g, nbr, mask)
         k = jnp.argmax(jnp.where(mask, logp, -jnp.inf))
         target = nbr[k]
         plan = jnp.full(PLAN_LEN, -1, jnp.int32).at[0].set(target)
@@ -48,7 +48,7 @@ def load_ariadne(weights: str, cfg: EnvConfig) -> Planner:
         from dare_jax.rl.loop import load_policy
 
         rc, _, params, _ = load_policy(weights, cfg)
-    return make_ariadne(rc.model_config(), cfg, rc.allow_stay).with_params(params)
+    return make_ariadne(rc.model_config(), cfg, rc.allow_stay, rc.pointer_centre).with_params(params)
 
 
 def _no_weights():

@@ -78,7 +78,8 @@ def collect_step(rc: RLConfig, cfg: EnvConfig, policy_params, envs: E.EnvState, 
     mc = rc.model_config()
     k_act, k_reset = jax.random.split(key)
     obs = jax.vmap(lambda g: compact_obs(g))(envs.graph)
-    logp, _ = policy_logp(mc, cfg, rc.allow_stay, policy_params, obs, pack_layouts(rc.pack_rows, rc.pack_levels, cfg))
+    logp, _ = policy_logp(mc, cfg, rc.allow_stay, policy_params, obs, pack_layouts(rc.pack_rows, rc.pack_levels, cfg),
+                          centre=rc.pointer_centre)
     action = jax.random.categorical(k_act, logp, axis=-1).astype(jnp.int32)
     new, reward, terminal = jax.vmap(lambda s, a: env_transition(s, a, rc, cfg))(envs, action)
     next_obs = jax.vmap(lambda g: compact_obs(g))(new.graph)

@@ -52,6 +52,13 @@ class RLConfig(JsonConfig):
     updates: int = 1
     warmup: int = 2000
     allow_stay: bool = False  # the self edge as an action (a zero-length hop; only when no other edge)
+    # the pointer's scores centred over the allowed actions before ARiADNE's 10 tanh clip
+    # (not in its code). The softmax ignores a common shift of the scores but the clip does
+    # not: without centring, the entropy bonus drove the common score to about -13 within
+    # ~100 updates of the cpu preset, every logit sat at -10, tanh's gradient vanished and
+    # the policy stayed uniform (session 14). False (the default, for files and runs from
+    # before the field) is ARiADNE's pointer exactly; every preset sets True.
+    pointer_centre: bool = False
     # speed only (same function): the networks see a batch's valid nodes packed into
     # batch x pack_rows rows, not every lattice slot; a batch with more nodes tries
     # pack_rows x 2, x 4, ... (pack_levels layouts in all), then the lattice layout
@@ -111,17 +118,18 @@ class RLConfig(JsonConfig):
 
 
 PRESETS: dict[str, RLConfig] = {
-    "paper": RLConfig(),
+    "paper": RLConfig(pointer_centre=True),
     # an eighth of the width, 2 layers, batch 32, 128 hops and 2 updates per iteration, a
     # higher learning rate: what 2 CPU cores train in an hour (measured here: one update
     # 1.2 s, 32 hops 0.27 s; at d 64 x 4 layers and batch 64 an update took 8.8 s)
     "cpu": RLConfig(d_model=32, enc_layers=2, enc_heads=4, enc_ffn=64, lr=3e-4, alpha_lr=3e-4, batch_size=32,
                     replay_size=10_000, n_envs=32, collect_steps=4, updates=2, warmup=1024, log_every=10,
-                    ckpt_every=50),
+                    ckpt_every=50, pointer_centre=True),
     # tiny, for the test suite: a 40 m world, seconds
     "test": RLConfig(d_model=16, enc_layers=1, enc_heads=2, enc_ffn=32, lr=1e-3, alpha_lr=1e-2, batch_size=8,
                      replay_size=64, target_every=4, n_envs=2, collect_steps=2, updates=1, warmup=4,
                      map_cells=100, max_steps=24, max_frontiers=96, maps="generated:4:0", log_every=2, pack_rows=32,
+                     pointer_centre=True,
                      ckpt_every=2),
 }
 

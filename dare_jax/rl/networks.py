@@ -111,6 +111,7 @@ def _state_and_neighbours(mc: ModelConfig, g: FlatGraph, nbr: jax.Array):
 
 class PolicyNet(nn.Module):
     cfg: ModelConfig
+    centre: bool = False  # RLConfig.pointer_centre: scores centred over the allowed actions before the clip
 
     @nn.compact
     def __call__(self, g: FlatGraph, nbr: jax.Array, mask: jax.Array) -> jax.Array:
@@ -121,9 +122,18 @@ class PolicyNet(nn.Module):
         s, nb = _state_and_neighbours(self.cfg, g, nbr)
         q = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_query")(s)
         k = nn.Dense(self.cfg.d_model, use_bias=False, name="pointer_key")(nb)
-        u = POINTER_CLIP * jnp.tanh(jnp.einsum("gkd,gd->gk", k, q) / math.sqrt(self.cfg.d_model))
-        out = jax.nn.log_softmax(jnp.where(mask, u, NEG), axis=-1)
+        out = pointer_logp(jnp.einsum("gkd,gd->gk", k, q) / math.sqrt(self.cfg.d_model), mask, self.centre)
         return out[0] if single else out
+
+
+def pointer_logp(score: jax.Array, mask: jax.Array, centre: bool) -> jax.Array:
+    """log-softmax over the allowed actions of ``10 tanh(score)`` (ARiADNE's clip), with the
+    scores first centred over the allowed actions when ``centre``: the softmax ignores a
+    common shift of the scores, the clip does not (see ``RLConfig.pointer_centre``)."""
+    if centre:
+        n = jnp.maximum(mask.sum(-1, keepdims=True), 1)
+        score = score - jnp.where(mask, score, 0.0).sum(-1, keepdims=True) / n
+    return jax.nn.log_softmax(jnp.where(mask, POINTER_CLIP * jnp.tanh(score), NEG), axis=-1)
 
 
 class QNet(nn.Module):
@@ -235,15 +245,16 @@ def _apply(fn, obs: dict, cfg: EnvConfig, allow_stay: bool, rows_per_graph: int)
 
 
 def policy_logp(mc: ModelConfig, cfg: EnvConfig, allow_stay: bool, params, obs: dict, rows_per_graph=0,
-                fixed: bool = False):
+                fixed: bool = False, centre: bool = False):
     """(log-probabilities [B, K], action mask [B, K]) of a batch of compact graphs [B, ...].
     ``rows_per_graph``: 0 = the lattice layout; an int > 0 packs the batch's valid nodes at
     that many rows a graph, falling back to the lattice layout when they do not fit; a
     tuple = the layouts of ``switch_layout`` (``pack_layouts``). ``fixed``: the int is the
-    layout, no fallback (the caller chose it with ``switch_layout``; the batch must fit)."""
+    layout, no fallback (the caller chose it with ``switch_layout``; the batch must fit).
+    ``centre``: ``PolicyNet.centre``."""
     def make(rows):
         def fn(g, nbr, mask):
-            return PolicyNet(mc).apply({"params": params}, g, nbr, mask), mask
+            return PolicyNet(mc, centre).apply({"params": params}, g, nbr, mask), mask
         return lambda o: _apply(fn, o, cfg, allow_stay, rows)
 
     if fixed:

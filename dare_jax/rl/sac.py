@@ -90,7 +90,8 @@ def _sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict, rows: i
     target_entropy = rc.target_entropy(cfg)
 
     # critic target (no gradient)
-    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"], rows, fixed=True)
+    next_logp, next_mask = policy_logp(mc, cfg, rc.allow_stay, st.policy, batch["next_obs"], rows, fixed=True,
+                                       centre=rc.pointer_centre)
     next_p = jnp.where(next_mask, jnp.exp(next_logp), 0.0)
     tq1, tq2 = twin_q(mc, cfg, st.q_target, batch["next_obs"], rows, fixed=True)
     soft = jnp.where(next_mask, jnp.minimum(tq1, tq2) - alpha * next_logp, 0.0)
@@ -106,7 +107,7 @@ def _sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict, rows: i
     qmin = jax.lax.stop_gradient(jnp.minimum(q1, q2))
 
     def pi_loss_fn(pp):
-        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"], rows, fixed=True)
+        logp, mask = policy_logp(mc, cfg, rc.allow_stay, pp, batch["obs"], rows, fixed=True, centre=rc.pointer_centre)
         p = jnp.where(mask, jnp.exp(logp), 0.0)
         loss = (p * jnp.where(mask, alpha * logp - qmin, 0.0)).sum(-1).mean()
         entropy = -(p * jnp.where(mask, logp, 0.0)).sum(-1)
