@@ -40,7 +40,7 @@ def _time(rc, cfg, free, start, iters: int, seed: int, pre_iters: int) -> dict:
     dt = time.perf_counter() - t0
     steps = iters * rc.n_envs * rc.collect_steps
     return {"n_envs": rc.n_envs, "collect_steps": rc.collect_steps, "updates": rc.updates,
-            "pack_rows": rc.pack_rows, "replay_nodes_per_graph": round(nodes, 1),
+            "pack_rows": rc.pack_rows, "pack_levels": rc.pack_levels, "replay_nodes_per_graph": round(nodes, 1),
             "env_steps_per_s": round(steps / dt, 1), "updates_per_s": round(iters * rc.updates / dt, 2),
             "s_per_iteration": round(dt / iters, 4), "compile_s": round(compile_s, 1)}
 
