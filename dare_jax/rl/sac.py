@@ -70,8 +70,9 @@ def sac_update(rc: RLConfig, cfg: EnvConfig, st: SACState, batch: dict):
 
     The node layout (the smallest packed one of ``pack_layouts(rc.pack_rows, rc.pack_levels)`` that holds both ``obs``
     and ``next_obs``, else the lattice layout) is chosen once for the whole update, so the
-    gradients hold only the layout that runs (a fallback inside each network call made
-    the update 1.5x slower: its gradients carried the lattice layout's residuals too)."""
+    gradients hold only the layout that runs (with a fallback inside each network call
+    instead, its gradients carried the lattice layout's residuals too: at the 64-row layout
+    on graphs of ~28 nodes, two updates cost 0.50 s with it and 0.11 s without, session 14)."""
     layouts = pack_layouts(rc.pack_rows, rc.pack_levels, cfg)
     both = [batch["obs"], batch["next_obs"]]
     st, metrics = switch_layout(lambda rows: functools.partial(_sac_update, rc, cfg, rows=rows), both, cfg, layouts,
