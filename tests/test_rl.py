@@ -470,3 +470,36 @@ def test_card_reproduce_line_names_the_overrides():
     changed = dict(run, rl=dict(RC.to_dict(), n_envs=7, allow_stay=True))
     assert _overrides(changed) == " --set n_envs=7 allow_stay=true"
     assert _overrides({"preset": "gone", "rl": {}}) == ""
+
+
+def test_sweep_of_train_rl_runs_resumes_and_equals_runs_alone(tmp_path):
+    """``"kind": "ariadne"`` sweep files train ``train-rl`` runs in turn: each run is the
+    same as that run trained alone, a rerun trains nothing again, summary.md ranks them."""
+    from dare_jax import cli
+    from dare_jax.rl.loop import abstract_state, manager, train_rl
+    from dare_jax.train import checkpoints as ckpt
+
+    spec = {"kind": "ariadne", "config": "test", "steps": 2, "out": str(tmp_path / "sw"), "skip_maps": 1,
+            "grid": {"seed": [3, 4]}}
+    f = tmp_path / "sweep.json"
+    f.write_text(json.dumps(spec))
+    assert cli.main(["sweep", str(f)]) == 0
+    rows = json.loads((tmp_path / "sw" / "summary.json").read_text())
+    assert [r["seed"] for r in rows] == [3, 4] and all(r["step"] == 2 for r in rows)
+    assert "success_rate" in (tmp_path / "sw" / "summary.md").read_text()
+    run3 = tmp_path / "sw" / "seed=3"
+    assert json.loads((run3 / "config.json").read_text())["skip_maps"] == 1
+    lines = len((run3 / "metrics.jsonl").read_text().splitlines())
+    assert cli.main(["sweep", str(f)]) == 0  # resumes: nothing left to train
+    assert len((run3 / "metrics.jsonl").read_text().splitlines()) == lines
+    train_rl("test", tmp_path / "alone", 2, seed=3, skip_maps=1, progress=False)
+    a = ckpt.restore(manager(run3), abstract_state(RC, CFG))
+    b = ckpt.restore(manager(tmp_path / "alone"), abstract_state(RC, CFG))
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({k: v for k, v in spec.items() if k != "steps"}))
+    from dare_jax.train.sweep import run_sweep
+
+    with pytest.raises(DareError, match="needs 'steps'"):
+        run_sweep(bad, progress=False)

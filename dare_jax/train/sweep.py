@@ -11,7 +11,8 @@ A sweep file (JSON, or TOML with the same keys)::
 their batches: data order follows the group's first seed); any other ModelConfig /
 TrainConfig field in the grid makes separate groups run one after another. Each run gets
 ``OUT/<name>`` (a normal RUN folder: export, evaluate and resume work on it) and the
-sweep writes ``OUT/summary.json`` and ``OUT/summary.md``. Rerunning resumes.
+sweep writes ``OUT/summary.json`` and ``OUT/summary.md``. Rerunning resumes. A file with
+``"kind": "ariadne"`` sweeps ``train-rl`` runs instead (``dare_jax.rl.sweep``).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def load_sweep(path: Path) -> dict:
         spec = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
     except (ValueError, tomllib.TOMLDecodeError) as e:
         raise DareError(f"sweep file {path} cannot be parsed ({e})") from None
-    for key in ("config", "data", "grid"):
+    for key in ("config", "grid") + (() if spec.get("kind") == "ariadne" else ("data",)):
         if key not in spec:
             raise DareError(f"sweep file {path} lacks {key!r}")
     if not isinstance(spec["grid"], dict) or not spec["grid"]:
@@ -50,8 +51,14 @@ def _name(point: dict) -> str:
 
 def run_sweep(path: Path, out: Path | None = None, progress: bool = True) -> list[dict]:
     spec = load_sweep(path)
-    mc, tc = preset(spec["config"])
     out = Path(out or spec.get("out") or Path("runs/sweeps") / Path(path).stem)
+    if spec.get("kind", "dare") == "ariadne":
+        from dare_jax.rl.sweep import run_rl_sweep
+
+        return run_rl_sweep(spec, out, progress)
+    if spec.get("kind", "dare") != "dare":
+        raise DareError(f"sweep file {path}: unknown kind {spec['kind']!r} (dare or ariadne)")
+    mc, tc = preset(spec["config"])
     grid = spec["grid"]
     keys = sorted(grid)
     for k in keys:
