@@ -122,7 +122,7 @@ PRESETS: dict[str, RLConfig] = {
     # an eighth of the width, 2 layers, batch 32, 128 hops and 2 updates per iteration, a
     # higher learning rate: what 2 CPU cores train in an hour (session 6 measured one update
     # at 1.2 s and 8.8 s at d 64 x 4 layers, batch 64; since session 14 an update takes about
-    # 0.05 s on graphs of ~28 nodes and 0.3 s on the ~150 of a policy that explores: README)
+    # 0.05 s on graphs of ~28 nodes and 0.3 s on the ~170 of a policy that explores: README)
     "cpu": RLConfig(d_model=32, enc_layers=2, enc_heads=4, enc_ffn=64, lr=3e-4, alpha_lr=3e-4, batch_size=32,
                     replay_size=10_000, n_envs=32, collect_steps=4, updates=2, warmup=1024, log_every=10,
                     ckpt_every=50, pointer_centre=True),
