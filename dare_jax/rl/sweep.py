@@ -18,7 +18,6 @@ the success rate, then the return, of the last tenth of their training episodes.
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 from pathlib import Path
@@ -26,10 +25,6 @@ from pathlib import Path
 import numpy as np
 
 from dare_jax.errors import DareError
-
-
-def _name(point: dict) -> str:
-    return ",".join(f"{k}={v}" for k, v in sorted(point.items()))
 
 
 def _last_tenth(run: Path) -> dict:
@@ -49,19 +44,15 @@ def _last_tenth(run: Path) -> dict:
 
 def run_rl_sweep(spec: dict, out: Path, progress: bool = True) -> list[dict]:
     from dare_jax.rl.loop import train_rl
+    from dare_jax.train.sweep import grid_points, run_name, write_summary
 
     if "steps" not in spec:
         raise DareError("an ariadne sweep file needs 'steps' (iterations of every run)")
-    grid = spec["grid"]
-    keys = sorted(grid)
-    for k in keys:
-        if not isinstance(grid[k], list) or not grid[k]:
-            raise DareError(f"sweep grid {k!r} must be a non-empty list")
-    points = [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+    keys, points = grid_points(spec)
     base = dict(spec.get("overrides", {}))
     summary = []
     for i, p in enumerate(points):
-        run = out / _name(p)
+        run = out / run_name(p)
         if progress:
             print(f"sweep: run {i + 1}/{len(points)}: {run}", flush=True)
         overrides = {**base, **{k: v for k, v in p.items() if k != "seed"}}
@@ -70,15 +61,10 @@ def run_rl_sweep(spec: dict, out: Path, progress: bool = True) -> list[dict]:
                        skip_maps=int(spec.get("skip_maps", 0)))
         summary.append({**p, **_last_tenth(run), "step": res["step"], "env_steps": res["env_steps"],
                         "updates": res["updates"], "wall_s": res["wall_s"]})
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    cols = keys + ["success_rate", "episode_return", "episodes", "step", "env_steps", "wall_s"]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
 
     def rank(r):
         return (-np.nan_to_num(r["success_rate"], nan=-1.0), -np.nan_to_num(r["episode_return"], nan=-1e9))
 
-    for row in sorted(summary, key=rank):
-        lines.append("| " + " | ".join(f"{row[c]:.5g}" if isinstance(row[c], float) else str(row[c]) for c in cols) + " |")
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    write_summary(out, summary, keys + ["success_rate", "episode_return", "episodes", "step", "env_steps", "wall_s"],
+                  rank)
     return summary

@@ -45,8 +45,28 @@ def load_sweep(path: Path) -> dict:
     return spec
 
 
-def _name(point: dict) -> str:
+def run_name(point: dict) -> str:
     return ",".join(f"{k}={v}" for k, v in sorted(point.items()))
+
+
+def grid_points(spec: dict) -> tuple[list[str], list[dict]]:
+    """(sorted grid keys, every point of the grid as {key: value}) of a sweep file."""
+    grid = spec["grid"]
+    keys = sorted(grid)
+    for k in keys:
+        if not isinstance(grid[k], list) or not grid[k]:
+            raise DareError(f"sweep grid {k!r} must be a non-empty list")
+    return keys, [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+
+
+def write_summary(out: Path, summary: list[dict], cols: list[str], rank) -> None:
+    """OUT/summary.json (rows in grid order) and OUT/summary.md (``cols``, sorted by ``rank``)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for row in sorted(summary, key=rank):
+        lines.append("| " + " | ".join(f"{row[c]:.5g}" if isinstance(row[c], float) else str(row[c]) for c in cols) + " |")
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
 
 
 def run_sweep(path: Path, out: Path | None = None, progress: bool = True) -> list[dict]:
@@ -59,31 +79,21 @@ def run_sweep(path: Path, out: Path | None = None, progress: bool = True) -> lis
     if spec.get("kind", "dare") != "dare":
         raise DareError(f"sweep file {path}: unknown kind {spec['kind']!r} (dare or ariadne)")
     mc, tc = preset(spec["config"])
-    grid = spec["grid"]
-    keys = sorted(grid)
-    for k in keys:
-        if not isinstance(grid[k], list) or not grid[k]:
-            raise DareError(f"sweep grid {k!r} must be a non-empty list")
-    points = [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+    keys, points = grid_points(spec)
     groups: dict[str, list[dict]] = {}
     for p in points:
-        shape_key = _name({k: v for k, v in p.items() if k not in VMAPPED})
+        shape_key = run_name({k: v for k, v in p.items() if k not in VMAPPED})
         groups.setdefault(shape_key, []).append(p)
     base = dict(spec.get("overrides", {}))
     summary = []
     for shape_key, pts in groups.items():
         overrides = {**base, **{k: v for k, v in pts[0].items() if k not in VMAPPED}}
-        runs = [RunSpec(out / _name(p), int(p.get("seed", 0)), float(p.get("lr", tc.lr))) for p in pts]
+        runs = [RunSpec(out / run_name(p), int(p.get("seed", 0)), float(p.get("lr", tc.lr))) for p in pts]
         resume = all((r.out / "config.json").is_file() for r in runs)
         res = train(spec["config"], [Path(d) for d in spec["data"]], runs, steps=spec.get("steps"), resume=resume,
                     overrides=overrides, rollout_maps=spec.get("rollout_maps"), progress=progress)
         for p, r in zip(pts, res):
             summary.append({**p, "group": shape_key or "-", **r})
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    cols = keys + ["val_loss", "val_hop_acc", "step", "samples_seen", "wall_s"]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for row in sorted(summary, key=lambda r: r["val_loss"]):
-        lines.append("| " + " | ".join(f"{row[c]:.5g}" if isinstance(row[c], float) else str(row[c]) for c in cols) + " |")
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    write_summary(out, summary, keys + ["val_loss", "val_hop_acc", "step", "samples_seen", "wall_s"],
+                  lambda r: r["val_loss"])
     return summary
