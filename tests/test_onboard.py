@@ -269,17 +269,18 @@ def test_graph_matches_jax_other_resolutions(cell, node):
 
 # ---- the planner ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("votes", [1, 3])
-def test_planner_matches_jax_dare_planner(weights, votes):
+@pytest.mark.parametrize("votes,temperature", [(1, 1.0), (3, 1.0), (3, 0.5)])
+def test_planner_matches_jax_dare_planner(weights, votes, temperature):
     """Same noise as the JAX planner's key stream -> the same hop, step after step (with
-    ``votes`` samples per plan, the same majority and the same path)."""
+    ``votes`` samples per plan, the same majority and the same path; with a temperature,
+    the same scaled initial noise)."""
     from dare_jax.planners.dare import make_dare
 
     path, params, _ = weights
     cfg = TINY
     free, start = tiny_maps(2, 0)
     reset, step = env_fns(cfg)
-    dare = make_dare(MC, cfg, votes=votes)
+    dare = make_dare(MC, cfg, votes=votes, temperature=temperature)
     act = jax.jit(dare.act)
     state = reset(jax.random.key(1), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
     ps = dare.init(jax.random.key(5), state, params)
@@ -290,7 +291,11 @@ def test_planner_matches_jax_dare_planner(weights, votes):
     for t in range(6):
         _, k_s = jax.random.split(ps.key)
         k0, _ = jax.random.split(k_s)
-        noise = np.asarray(jax.random.normal(k0, (votes, MC.pred_horizon, MC.action_dim), jnp.float32))
+        shape = (votes, MC.pred_horizon, MC.action_dim)
+        if temperature == 1.0:
+            noise = np.asarray(jax.random.normal(k0, shape, jnp.float32))
+        else:  # planners.dare: x_T = temperature * N(0, I) from its own fold of the key
+            noise = temperature * np.asarray(jax.random.normal(jax.random.fold_in(k_s, 1), shape, jnp.float32))
         robot_cell = np.asarray(state.graph.cells)[int(state.node)]
         wp = planner.plan(to_grid(np.asarray(state.belief)), res, origin, origin + (robot_cell + 0.5) * res,
                           noise=noise)
@@ -420,3 +425,23 @@ def test_bad_input(weights, tmp_path):
     assert issubclass(OnboardWeightsError, ValueError)
     json.dumps(p.last["timings_ms"])
     assert dataclasses.is_dataclass(p.last["graph"])
+
+
+def test_planner_temperature_scales_its_drawn_noise(weights):
+    """Drawn x_T is temperature * N(0, I): at 0 the plan does not depend on the seed or the
+    votes and equals the plan from explicit zero noise; a bad temperature is named."""
+    path = weights[0]
+    free, start = tiny_maps(2, 0)
+    grid, cell = sim_grid(free[1], start[1], TINY)
+    res, origin = 0.4, np.zeros(2)
+    pose = origin + (cell + 0.5) * res
+    cold = [OnboardPlanner.from_file(path, seed=s, votes=v, temperature=0.0).plan(grid, res, origin, pose)
+            for s, v in ((0, 1), (1, 1), (2, 3))]
+    for wp in cold[1:]:
+        np.testing.assert_allclose(wp, cold[0])
+    zero = np.zeros((MC.pred_horizon, MC.action_dim), np.float32)
+    np.testing.assert_allclose(OnboardPlanner.from_file(path, temperature=0.0).plan(grid, res, origin, pose,
+                                                                                    noise=zero), cold[0])
+    for bad in (-1.0, float("inf"), "hot"):
+        with pytest.raises(OnboardError, match="temperature"):
+            OnboardPlanner.from_file(path, temperature=bad)

@@ -209,6 +209,17 @@ def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
     assert OnboardPlanner.from_file(f5).votes == 5 and OnboardPlanner.from_file(f).votes == 1
     with pytest.raises(DareError, match="votes"):
         export_params(params, mc, TINY, tmp_path / "w0.npz", votes=0)
+    # the same for the temperature (scale of DDIM's initial noise); files before it read 1
+    ft = export_params(params, mc, TINY, tmp_path / "wt.npz", votes=5, temperature=0.5)
+    assert "temperature 0.5" in load_dare(str(ft), TINY).description
+    assert "temperature" not in load_dare(str(ft), TINY, temperature=1.0).description
+    assert "temperature" not in load_dare(str(f5), TINY).description
+    assert OnboardPlanner.from_file(ft).temperature == 0.5 and OnboardPlanner.from_file(f5).temperature == 1.0
+    for bad in (-0.5, float("nan"), "warm"):
+        with pytest.raises(DareError, match="temperature"):
+            export_params(params, mc, TINY, tmp_path / "wb.npz", temperature=bad)
+        with pytest.raises(DareError, match="temperature"):
+            load_dare(str(f5), TINY, temperature=bad)
 
 
 def test_export_folds_coord_scale_into_the_embedding(tmp_path):
@@ -234,6 +245,34 @@ def test_export_folds_coord_scale_into_the_embedding(tmp_path):
     got = DarePolicy(mc2).apply({"params": p2}, g, method=DarePolicy.encode)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5)
     assert np.abs(np.asarray(want)).max() > 0
+
+
+def test_temperature_zero_makes_the_plan_independent_of_the_noise_key():
+    """x_T = temperature * N(0, I): at 0 every sample starts from zeros, so neither the key
+    nor the votes change the hop; at 1 (as trained) the keys do."""
+    import jax.numpy as jnp
+
+    from dare_jax.env.rollout import rollout
+    from dare_jax.model.config import preset
+    from dare_jax.planners.dare import make_dare
+    from dare_jax.train.loop import new_states
+    from tests.helpers import TINY, tiny_maps
+
+    mc, tc = preset("test")
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
+    free, start = tiny_maps(1)
+    free, start = jnp.asarray(np.repeat(free, 4, 0)), jnp.asarray(np.repeat(start, 4, 0))
+    keys = jax.random.split(jax.random.key(3), 4)
+
+    def plans(**kw):
+        _, tr = rollout(make_dare(mc, TINY, **kw).with_params(params), keys, free, start, TINY, 6, True)
+        return np.asarray(tr.plan)  # [steps, B, plan]
+
+    cold = plans(temperature=0.0)
+    assert (cold == cold[:, :1]).all()  # four keys, one plan sequence
+    np.testing.assert_array_equal(plans(temperature=0.0, votes=3), cold)
+    warm = plans(temperature=1.0)
+    assert not (warm == warm[:, :1]).all()
 
 
 def test_dare_planner_explores_in_batched_rollouts():

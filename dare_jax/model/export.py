@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import jax
@@ -18,14 +19,27 @@ from dare_jax.onboard.weights import WeightsError, flatten, read_weights, unflat
 GRAPH_FIELDS = ("neighbour_radius",)
 
 
-def schedule_record(mc: ModelConfig, votes: int = 1) -> dict:
-    """The sampler settings a weight file carries: schedule, DDIM steps and ``votes`` (hop
-    sequences sampled per plan, majority executed; the planners' default for this file)."""
+def check_temperature(temperature) -> float:
+    """The scale of DDIM's initial noise as a float, or a DareError naming the bad value."""
+    try:
+        t = float(temperature)
+    except (TypeError, ValueError):
+        raise DareError(f"temperature must be a number >= 0, got {temperature!r}") from None
+    if not (math.isfinite(t) and t >= 0):
+        raise DareError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), got {t}")
+    return t
+
+
+def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0) -> dict:
+    """The sampler settings a weight file carries: schedule, DDIM steps, ``votes`` (hop
+    sequences sampled per plan, majority executed) and ``temperature`` (the scale of DDIM's
+    initial noise); the last two are the planners' defaults for this file."""
     if int(votes) < 1:
         raise DareError(f"votes must be >= 1, got {votes}")
     s = cosine_schedule(mc.diffusion_steps)
     return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
-            "votes": int(votes), "alphas_cumprod": s["alphas_cumprod"].tolist()}
+            "votes": int(votes), "temperature": check_temperature(temperature),
+            "alphas_cumprod": s["alphas_cumprod"].tolist()}
 
 
 def file_votes(manifest: dict | None) -> int:
@@ -33,7 +47,14 @@ def file_votes(manifest: dict | None) -> int:
     return int(((manifest or {}).get("schedule") or {}).get("votes", 1))
 
 
-def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1) -> Path:
+def file_temperature(manifest: dict | None) -> float:
+    """The temperature a weight file recommends (1, the trained sampler, for files written
+    before temperature existed, and RUN folders)."""
+    return check_temperature(((manifest or {}).get("schedule") or {}).get("temperature", 1.0))
+
+
+def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1,
+                  temperature: float = 1.0) -> Path:
     """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
     x and y), so the file's model has coord_scale 1 and any reader computes the same function."""
     tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
@@ -44,7 +65,7 @@ def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | Non
         k[:2] *= np.float32(mc.coord_scale)
         tree["encoder"]["embed"]["kernel"] = k
         mc = dataclasses.replace(mc, coord_scale=1.0)
-    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes), meta)
+    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes, temperature), meta)
 
 
 def _to_dict(tree):

@@ -77,7 +77,7 @@ class OnboardPlanner:
                  frontier_voxel: float | None = None, min_utility: int | None = None,
                  free_threshold: int = 25, occupied_threshold: int = 65, ddim_steps: int | None = None,
                  seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None,
-                 votes: int | None = None):
+                 votes: int | None = None, temperature: float | None = None):
         try:
             self.mc = ModelConfig.from_dict(manifest["model"])
             sched = np.asarray(manifest["schedule"]["alphas_cumprod"], np.float32)
@@ -91,6 +91,14 @@ class OnboardPlanner:
         self.votes = int(manifest["schedule"].get("votes", 1) if votes is None else votes)
         if self.votes < 1:
             raise OnboardError(f"votes must be >= 1, got {votes}")
+        t = manifest["schedule"].get("temperature", 1.0) if temperature is None else temperature
+        try:
+            self.temperature = float(t)
+        except (TypeError, ValueError):
+            raise OnboardError(f"temperature must be a number >= 0, got {t!r}") from None
+        if not (math.isfinite(self.temperature) and self.temperature >= 0):
+            raise OnboardError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), "
+                               f"got {self.temperature}")
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
             raise OnboardWeightsError(f"model action_dim {self.mc.action_dim} does not fit neighbour_radius "
@@ -195,7 +203,8 @@ class OnboardPlanner:
         """Waypoints float64[Tp - To + 1, 2]: world (x, y) of the nodes after each predicted hop (the
         first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A], or
         [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, ties to
-        the earliest sample, and its sample's path is returned, as ``planners.dare``)."""
+        the earliest sample, and its sample's path is returned, as ``planners.dare``). Explicit
+        noise is x_T as given; drawn noise is scaled by ``temperature``."""
         t0 = time.perf_counter()
         try:
             res = float(resolution)
@@ -225,6 +234,10 @@ class OnboardPlanner:
             noise = np.asarray(noise)
             if noise.shape[0] != self.votes:
                 raise OnboardError(f"noise for {self.votes} votes needs shape [{self.votes}, Tp, A], got {noise.shape}")
+        if noise is None and self.temperature != 1.0:  # x_T = temperature * N(0, I)
+            shape = (self.votes, self.policy.mc.pred_horizon, self.policy.mc.action_dim)
+            noise = (self.temperature * self.rng.standard_normal(shape, dtype=np.float32)).astype(np.float32)
+            noise = noise if self.votes > 1 else noise[0]
         picks = []
         for v in range(self.votes):
             x = self.policy.sample(cond, noise=None if noise is None else (noise[v] if self.votes > 1 else noise),

@@ -13,6 +13,11 @@ direction and are left out) is taken instead. The predicted path from the curren
 ``votes`` > 1 (not in the paper; a test-time lever) samples that many hop sequences from
 independent noise in one batched DDIM call and executes the hop most of them choose
 (ties go to the earliest sample); the plan drawn is that of the first sample choosing it.
+
+``temperature`` (not in the paper; a test-time lever) scales the initial noise x_T of
+DDIM: 1 is the trained sampler; below 1 draws the samples toward the model's mode, and 0
+starts every sample from x_T = 0, so the DDIM plan is deterministic (``votes`` and the
+seed then change nothing).
 """
 
 from __future__ import annotations
@@ -88,15 +93,16 @@ def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int 
 
 @functools.lru_cache(maxsize=None)
 def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int = 1) -> Planner:
+              votes: int = 1, temperature: float = 1.0) -> Planner:
     """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
+    from dare_jax.errors import DareError
+
     if votes < 1:
-        from dare_jax.errors import DareError
-
         raise DareError(f"votes must be >= 1, got {votes}")
-    if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
-        from dare_jax.errors import DareError
+    from dare_jax.model.export import check_temperature
 
+    temperature = check_temperature(temperature)
+    if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
     steps = mc.ddim_steps if steps is None else int(steps)
     model = DarePolicy(mc)
@@ -116,13 +122,15 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         prev = jnp.where(ps.first, feat, ps.prev)
         cond = jnp.broadcast_to(jnp.stack([prev, feat])[None], (votes, 2, prev.shape[-1]))  # [V, To=2, d]
         key, k_s = jax.random.split(ps.key)
+        shape = (votes, mc.pred_horizon, mc.action_dim)
+        x_init = None if temperature == 1.0 else temperature * jax.random.normal(jax.random.fold_in(k_s, 1), shape)
 
         def eps_fn(x, t):
             out = model.apply({"params": params}, x, jnp.full((votes,), t, jnp.int32), cond,
                               method=DarePolicy.predict_noise)
             return as_epsilon(out, x, t, alphas, mc.prediction)
 
-        xs = sample(eps_fn, k_s, (votes, mc.pred_horizon, mc.action_dim), mc.diffusion_steps, sampler, steps)
+        xs = sample(eps_fn, k_s, shape, mc.diffusion_steps, sampler, steps, x_init=x_init)
         if votes == 1:
             k, hops, ok = choose_hop(xs[0], o.robot_edge, cfg, mc.obs_horizon)
         else:
@@ -134,27 +142,30 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32)), plan
 
-    vote = f", majority of {votes} samples" if votes > 1 else ""
+    vote = (f", majority of {votes} samples" if votes > 1 else "") + \
+        (f", temperature {temperature:g}" if temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,
                    description=f"DARE diffusion policy ({sampler}, "
                                f"{steps if sampler == 'ddim' else mc.diffusion_steps} steps{vote})")
 
 
 def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int | None = None) -> Planner:
+              votes: int | None = None, temperature: float | None = None) -> Planner:
     """A DARE planner with weights from an exported ``.npz`` or a training RUN folder;
-    ``votes`` None takes the file's recommendation (``export --votes``; 1 for a RUN)."""
-    from dare_jax.model.export import file_votes, load_weights
+    ``votes`` and ``temperature`` None take the file's recommendation (``export --votes``,
+    ``--temperature``; 1 and 1 for a RUN)."""
+    from dare_jax.model.export import check_temperature, file_temperature, file_votes, load_weights
 
     mc, params, manifest = load_weights(weights, cfg)
     votes = file_votes(manifest) if votes is None else int(votes)
-    return make_dare(mc, cfg, sampler, steps, votes).with_params(params)
+    temperature = file_temperature(manifest) if temperature is None else check_temperature(temperature)
+    return make_dare(mc, cfg, sampler, steps, votes, temperature).with_params(params)
 
 
 from dare_jax.planners import register  # noqa: E402
 
-register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=None, **_:
-                 load_dare(weights, cfg, sampler, steps, votes) if weights else _no_weights())
+register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=None, temperature=None, **_:
+                 load_dare(weights, cfg, sampler, steps, votes, temperature) if weights else _no_weights())
 
 
 def _no_weights():
