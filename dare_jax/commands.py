@@ -16,7 +16,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              gif: bool = False, gif_limit: int | None = None, versus: str | None = None,
              max_frontiers: int | None = None, sensor_footprint: int = 1, weights: str | None = None,
              sampler: str = "ddim", ddim_steps: int | None = None, votes: int | None = None,
-             temperature: float | None = None) -> None:
+             temperature: float | None = None, hot_after: int | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     ``--sensor-footprint 1`` (default) is SPEC.md's lidar and the authors' last sensor.py; 3 their earlier one (a 3 x 3 patch per ray cell).
@@ -24,7 +24,9 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     with ``--sampler ddim|ddpm``, ``--ddim-steps`` and ``--votes V`` (execute the hop most
     of V sampled plans choose; not in the paper; default: what the weight file says, see
     ``export --votes``) and ``--temperature`` (scale of DDIM's initial noise, 1 as trained;
-    0 makes the plan deterministic; not in the paper; default: the file's); planner ``ariadne`` takes a
+    0 makes the plan deterministic; not in the paper; default: the file's) with
+    ``--hot-after N`` (temperature 1 on a node the robot stands on for the N-th time; 0
+    never; default: the file's); planner ``ariadne`` takes a
     ``train-rl`` RUN folder there.
     """
     from dare_jax.cli import _setup_jax
@@ -41,7 +43,8 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     cfg = EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint)
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
-    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps, "votes": votes, "temperature": temperature},
+    opts = {"dare": {"weights": weights, "sampler": sampler, "steps": ddim_steps, "votes": votes, "temperature": temperature,
+                     "hot_after": hot_after},
             "ariadne": {"weights": weights}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
         planner_options=opts)
@@ -215,12 +218,13 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
            which: str = "best", card: bool = True, eval_results: Path | None = None, votes: int = 1,
-           temperature: float = 1.0) -> None:
+           temperature: float = 1.0, hot_after: int = 0) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
     ``--votes V`` records the planners' default for the file: sample V hop sequences per
     plan and execute the majority's hop (``evaluate``, ``demo`` and the onboard planner);
-    ``--temperature T`` their scale of DDIM's initial noise (1 as trained).
+    ``--temperature T`` their scale of DDIM's initial noise (1 as trained) and ``--hot-after
+    N`` the visit of a node from which they sample at temperature 1 (0 never).
 
     Also writes a model card beside it (OUT with .md: corpus, config, steps, samples seen,
     hardware, wall time, validation loss, the commands; ``--eval-results results.json``
@@ -239,8 +243,8 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     meta = {"run": str(run), "step": info["step"], "ema": ema, "which": which,
             "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
             "data": raw.get("data"), "metrics": info.get("metrics"), "votes": votes,
-            "temperature": temperature}
-    path = export_params(params, mc, cfg, out, meta, votes=votes, temperature=temperature)
+            "temperature": temperature, "hot_after": hot_after}
+    path = export_params(params, mc, cfg, out, meta, votes=votes, temperature=temperature, hot_after=hot_after)
     if card:
         from dare_jax.train.card import write_card
 

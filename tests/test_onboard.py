@@ -269,22 +269,23 @@ def test_graph_matches_jax_other_resolutions(cell, node):
 
 # ---- the planner ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("votes,temperature", [(1, 1.0), (3, 1.0), (3, 0.5)])
-def test_planner_matches_jax_dare_planner(weights, votes, temperature):
+@pytest.mark.parametrize("votes,temperature,hot_after", [(1, 1.0, 0), (3, 1.0, 0), (3, 0.5, 0), (1, 0.0, 2)])
+def test_planner_matches_jax_dare_planner(weights, votes, temperature, hot_after):
     """Same noise as the JAX planner's key stream -> the same hop, step after step (with
     ``votes`` samples per plan, the same majority and the same path; with a temperature,
-    the same scaled initial noise)."""
+    the same scaled initial noise, and temperature 1 on the same revisits)."""
     from dare_jax.planners.dare import make_dare
 
     path, params, _ = weights
     cfg = TINY
     free, start = tiny_maps(2, 0)
     reset, step = env_fns(cfg)
-    dare = make_dare(MC, cfg, votes=votes, temperature=temperature)
+    dare = make_dare(MC, cfg, votes=votes, temperature=temperature, hot_after=hot_after)
     act = jax.jit(dare.act)
     state = reset(jax.random.key(1), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
     ps = dare.init(jax.random.key(5), state, params)
-    planner = OnboardPlanner.from_file(path, seed=0, max_frontiers=cfg.max_frontiers, votes=votes)
+    planner = OnboardPlanner.from_file(path, seed=0, max_frontiers=cfg.max_frontiers, votes=votes,
+                                       temperature=temperature, hot_after=hot_after)
     res = cfg.cell_size
     origin = -np.asarray(start[0], np.float64) * res
     fallbacks = 0
@@ -294,8 +295,8 @@ def test_planner_matches_jax_dare_planner(weights, votes, temperature):
         shape = (votes, MC.pred_horizon, MC.action_dim)
         if temperature == 1.0:
             noise = np.asarray(jax.random.normal(k0, shape, jnp.float32))
-        else:  # planners.dare: x_T = temperature * N(0, I) from its own fold of the key
-            noise = temperature * np.asarray(jax.random.normal(jax.random.fold_in(k_s, 1), shape, jnp.float32))
+        else:  # planners.dare: x_T = temperature * N(0, I) from its own fold of the key (both scale it)
+            noise = np.asarray(jax.random.normal(jax.random.fold_in(k_s, 1), shape, jnp.float32))
         robot_cell = np.asarray(state.graph.cells)[int(state.node)]
         wp = planner.plan(to_grid(np.asarray(state.belief)), res, origin, origin + (robot_cell + 0.5) * res,
                           noise=noise)
@@ -311,6 +312,8 @@ def test_planner_matches_jax_dare_planner(weights, votes, temperature):
         state, accepted = step(state, target)
         assert bool(accepted)
     assert fallbacks == int(ps.fallbacks)
+    assert sorted(planner.visits.values()) == sorted(v for v in np.asarray(ps.visits).tolist() if v)
+    assert not hot_after or max(planner.visits.values()) >= hot_after  # the hot branch ran
 
 
 def sim_grid(free, start, cfg, steps=0):
@@ -445,3 +448,5 @@ def test_planner_temperature_scales_its_drawn_noise(weights):
     for bad in (-1.0, float("inf"), "hot"):
         with pytest.raises(OnboardError, match="temperature"):
             OnboardPlanner.from_file(path, temperature=bad)
+    with pytest.raises(OnboardError, match="hot_after"):
+        OnboardPlanner.from_file(path, hot_after=-2)

@@ -215,6 +215,9 @@ def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
     assert "temperature" not in load_dare(str(ft), TINY, temperature=1.0).description
     assert "temperature" not in load_dare(str(f5), TINY).description
     assert OnboardPlanner.from_file(ft).temperature == 0.5 and OnboardPlanner.from_file(f5).temperature == 1.0
+    fh = export_params(params, mc, TINY, tmp_path / "wh.npz", temperature=0.5, hot_after=3)
+    assert "3. visit" in load_dare(str(fh), TINY).description and "visit" not in load_dare(str(ft), TINY).description
+    assert OnboardPlanner.from_file(fh).hot_after == 3 and OnboardPlanner.from_file(ft).hot_after == 0
     for bad in (-0.5, float("nan"), "warm"):
         with pytest.raises(DareError, match="temperature"):
             export_params(params, mc, TINY, tmp_path / "wb.npz", temperature=bad)
@@ -273,6 +276,12 @@ def test_temperature_zero_makes_the_plan_independent_of_the_noise_key():
     np.testing.assert_array_equal(plans(temperature=0.0, votes=3), cold)
     warm = plans(temperature=1.0)
     assert not (warm == warm[:, :1]).all()
+    # hot_after 1: every node is hot from its first visit, so the keys matter again
+    hot = plans(temperature=0.0, hot_after=1)
+    assert not (hot == hot[:, :1]).all()
+    np.testing.assert_array_equal(plans(temperature=0.0, hot_after=99), cold)
+    with pytest.raises(DareError, match="hot_after"):
+        make_dare(mc, TINY, temperature=0.5, hot_after=-1)
 
 
 def test_dare_planner_explores_in_batched_rollouts():

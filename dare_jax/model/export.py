@@ -30,15 +30,18 @@ def check_temperature(temperature) -> float:
     return t
 
 
-def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0) -> dict:
+def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> dict:
     """The sampler settings a weight file carries: schedule, DDIM steps, ``votes`` (hop
-    sequences sampled per plan, majority executed) and ``temperature`` (the scale of DDIM's
-    initial noise); the last two are the planners' defaults for this file."""
+    sequences sampled per plan, majority executed), ``temperature`` (the scale of DDIM's
+    initial noise) and ``hot_after`` (temperature 1 from the N-th visit of a node; 0 never);
+    the last three are the planners' defaults for this file."""
     if int(votes) < 1:
         raise DareError(f"votes must be >= 1, got {votes}")
+    if int(hot_after) < 0:
+        raise DareError(f"hot_after must be >= 0 (0: never), got {hot_after}")
     s = cosine_schedule(mc.diffusion_steps)
     return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
-            "votes": int(votes), "temperature": check_temperature(temperature),
+            "votes": int(votes), "temperature": check_temperature(temperature), "hot_after": int(hot_after),
             "alphas_cumprod": s["alphas_cumprod"].tolist()}
 
 
@@ -53,8 +56,13 @@ def file_temperature(manifest: dict | None) -> float:
     return check_temperature(((manifest or {}).get("schedule") or {}).get("temperature", 1.0))
 
 
+def file_hot_after(manifest: dict | None) -> int:
+    """The visit count from which a weight file's planners sample at temperature 1 (0: never)."""
+    return int(((manifest or {}).get("schedule") or {}).get("hot_after", 0))
+
+
 def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1,
-                  temperature: float = 1.0) -> Path:
+                  temperature: float = 1.0, hot_after: int = 0) -> Path:
     """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
     x and y), so the file's model has coord_scale 1 and any reader computes the same function."""
     tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
@@ -65,7 +73,7 @@ def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | Non
         k[:2] *= np.float32(mc.coord_scale)
         tree["encoder"]["embed"]["kernel"] = k
         mc = dataclasses.replace(mc, coord_scale=1.0)
-    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes, temperature), meta)
+    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes, temperature, hot_after), meta)
 
 
 def _to_dict(tree):

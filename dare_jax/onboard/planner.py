@@ -77,7 +77,7 @@ class OnboardPlanner:
                  frontier_voxel: float | None = None, min_utility: int | None = None,
                  free_threshold: int = 25, occupied_threshold: int = 65, ddim_steps: int | None = None,
                  seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None,
-                 votes: int | None = None, temperature: float | None = None):
+                 votes: int | None = None, temperature: float | None = None, hot_after: int | None = None):
         try:
             self.mc = ModelConfig.from_dict(manifest["model"])
             sched = np.asarray(manifest["schedule"]["alphas_cumprod"], np.float32)
@@ -99,6 +99,9 @@ class OnboardPlanner:
         if not (math.isfinite(self.temperature) and self.temperature >= 0):
             raise OnboardError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), "
                                f"got {self.temperature}")
+        self.hot_after = int(manifest["schedule"].get("hot_after", 0) if hot_after is None else hot_after)
+        if self.hot_after < 0:
+            raise OnboardError(f"hot_after must be >= 0 (0: never), got {hot_after}")
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
             raise OnboardWeightsError(f"model action_dim {self.mc.action_dim} does not fit neighbour_radius "
@@ -141,6 +144,7 @@ class OnboardPlanner:
         self.anchor: np.ndarray | None = None  # world (x, y) of the lattice origin node
         self.prev_feature: np.ndarray | None = None
         self.visited: set[tuple[int, int]] = set()
+        self.visits: dict[tuple[int, int], int] = {}  # plan calls made standing on each node
         self.rng = np.random.default_rng(self.seed)
         self.steps = 0
         self.last = {}
@@ -203,8 +207,9 @@ class OnboardPlanner:
         """Waypoints float64[Tp - To + 1, 2]: world (x, y) of the nodes after each predicted hop (the
         first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A], or
         [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, ties to
-        the earliest sample, and its sample's path is returned, as ``planners.dare``). Explicit
-        noise is x_T as given; drawn noise is scaled by ``temperature``."""
+        the earliest sample, and its sample's path is returned, as ``planners.dare``). With a
+        ``temperature`` other than 1 the noise (drawn or given) is scaled by it, or by 1 on a node
+        this planner has stood on ``hot_after`` times (``planners.dare``)."""
         t0 = time.perf_counter()
         try:
             res = float(resolution)
@@ -224,7 +229,9 @@ class OnboardPlanner:
         anchor_cell = np.floor((anchor - origin) / res).astype(np.int64)
         g = build_graph(belief, anchor_cell, rcell, self.visited, settings)
         self.anchor = anchor
-        self.visited.add(tuple(int(v) for v in g.ij[g.robot]))
+        here = tuple(int(v) for v in g.ij[g.robot])
+        self.visited.add(here)
+        self.visits[here] = self.visits.get(here, 0) + 1
         t1 = time.perf_counter()
         feat = self.policy.encoder(g.features, g.nbr, g.edge, g.robot)
         t2 = time.perf_counter()
@@ -234,9 +241,12 @@ class OnboardPlanner:
             noise = np.asarray(noise)
             if noise.shape[0] != self.votes:
                 raise OnboardError(f"noise for {self.votes} votes needs shape [{self.votes}, Tp, A], got {noise.shape}")
-        if noise is None and self.temperature != 1.0:  # x_T = temperature * N(0, I)
+        if self.temperature != 1.0:  # x_T = temperature * eps, eps ~ N(0, I) drawn or given
+            temp = 1.0 if self.hot_after and self.visits[here] >= self.hot_after else self.temperature
             shape = (self.votes, self.policy.mc.pred_horizon, self.policy.mc.action_dim)
-            noise = (self.temperature * self.rng.standard_normal(shape, dtype=np.float32)).astype(np.float32)
+            eps = self.rng.standard_normal(shape, dtype=np.float32) if noise is None else \
+                np.asarray(noise, np.float32).reshape(shape)
+            noise = (np.float32(temp) * eps).astype(np.float32)
             noise = noise if self.votes > 1 else noise[0]
         picks = []
         for v in range(self.votes):

@@ -17,7 +17,9 @@ independent noise in one batched DDIM call and executes the hop most of them cho
 ``temperature`` (not in the paper; a test-time lever) scales the initial noise x_T of
 DDIM: 1 is the trained sampler; below 1 draws the samples toward the model's mode, and 0
 starts every sample from x_T = 0, so the DDIM plan is deterministic (``votes`` and the
-seed then change nothing).
+seed then change nothing). Below 1 the robot sometimes circles (a deterministic sampler
+repeats itself on a belief that stops changing), so ``hot_after`` N > 0 samples at
+temperature 1, as trained, on a node the robot stands on for the N-th time or more.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class DareState:
     first: jax.Array  # bool no previous step yet
     key: jax.Array
     fallbacks: jax.Array  # int32 steps that needed the direction-matching fallback
+    visits: jax.Array  # int32[n_nodes] times the robot stood on each lattice slot (at act)
 
 
 def fallback_choice(hops: jax.Array, edges: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -93,7 +96,7 @@ def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int 
 
 @functools.lru_cache(maxsize=None)
 def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int = 1, temperature: float = 1.0) -> Planner:
+              votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> Planner:
     """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
     from dare_jax.errors import DareError
 
@@ -102,6 +105,9 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
     from dare_jax.model.export import check_temperature
 
     temperature = check_temperature(temperature)
+    if int(hot_after) < 0:
+        raise DareError(f"hot_after must be >= 0 (0: never), got {hot_after}")
+    hot_after = int(hot_after)
     if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
     steps = mc.ddim_steps if steps is None else int(steps)
@@ -115,7 +121,7 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
 
     def init(key, state, params):
         return DareState(prev=jnp.zeros(mc.d_model, jnp.float32), first=jnp.bool_(True), key=key,
-                         fallbacks=jnp.int32(0))
+                         fallbacks=jnp.int32(0), visits=jnp.zeros(cfg.n_nodes, jnp.int32))
 
     def act(ps: DareState, state, params):
         feat, o = encode(params, state)
@@ -123,7 +129,11 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         cond = jnp.broadcast_to(jnp.stack([prev, feat])[None], (votes, 2, prev.shape[-1]))  # [V, To=2, d]
         key, k_s = jax.random.split(ps.key)
         shape = (votes, mc.pred_horizon, mc.action_dim)
-        x_init = None if temperature == 1.0 else temperature * jax.random.normal(jax.random.fold_in(k_s, 1), shape)
+        visits = ps.visits.at[o.robot].add(1)
+        temp = jnp.float32(temperature)
+        if hot_after:
+            temp = jnp.where(visits[o.robot] >= hot_after, jnp.float32(1.0), temp)
+        x_init = None if temperature == 1.0 else temp * jax.random.normal(jax.random.fold_in(k_s, 1), shape)
 
         def eps_fn(x, t):
             out = model.apply({"params": params}, x, jnp.full((votes,), t, jnp.int32), cond,
@@ -140,32 +150,36 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         target = o.robot_nbr[k]
         plan = plan_slots(o.robot, hops, cfg)
         return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
-                                 fallbacks=ps.fallbacks + (~ok).astype(jnp.int32)), plan
+                                 fallbacks=ps.fallbacks + (~ok).astype(jnp.int32), visits=visits), plan
 
     vote = (f", majority of {votes} samples" if votes > 1 else "") + \
-        (f", temperature {temperature:g}" if temperature != 1.0 else "")
+        (f", temperature {temperature:g}" if temperature != 1.0 else "") + \
+        (f" (1 from the {hot_after}. visit of a node)" if hot_after and temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,
                    description=f"DARE diffusion policy ({sampler}, "
                                f"{steps if sampler == 'ddim' else mc.diffusion_steps} steps{vote})")
 
 
 def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int | None = None, temperature: float | None = None) -> Planner:
+              votes: int | None = None, temperature: float | None = None,
+              hot_after: int | None = None) -> Planner:
     """A DARE planner with weights from an exported ``.npz`` or a training RUN folder;
     ``votes`` and ``temperature`` None take the file's recommendation (``export --votes``,
     ``--temperature``; 1 and 1 for a RUN)."""
-    from dare_jax.model.export import check_temperature, file_temperature, file_votes, load_weights
+    from dare_jax.model.export import check_temperature, file_hot_after, file_temperature, file_votes, load_weights
 
     mc, params, manifest = load_weights(weights, cfg)
     votes = file_votes(manifest) if votes is None else int(votes)
     temperature = file_temperature(manifest) if temperature is None else check_temperature(temperature)
-    return make_dare(mc, cfg, sampler, steps, votes, temperature).with_params(params)
+    hot_after = file_hot_after(manifest) if hot_after is None else int(hot_after)
+    return make_dare(mc, cfg, sampler, steps, votes, temperature, hot_after).with_params(params)
 
 
 from dare_jax.planners import register  # noqa: E402
 
-register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=None, temperature=None, **_:
-                 load_dare(weights, cfg, sampler, steps, votes, temperature) if weights else _no_weights())
+register("dare")(lambda cfg, weights=None, sampler="ddim", steps=None, votes=None, temperature=None,
+                 hot_after=None, **_:
+                 load_dare(weights, cfg, sampler, steps, votes, temperature, hot_after) if weights else _no_weights())
 
 
 def _no_weights():
