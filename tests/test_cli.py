@@ -131,6 +131,14 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     card = (tmp_path / "x0.md").read_text()  # the card's command remakes this run
     assert "--steps 2 --batch 4 --set" in card and "prediction=sample" in card and "dropout=0" in card
     assert "open-loop hop accuracy" in card
+    # the sampler defaults travel with the file and its card's export command
+    rc, out, err = run(capsys, "export", str(x0), "--out", str(tmp_path / "x0t.npz"), "--votes", "3",
+                       "--temperature", "0.5", "--hot-after", "3")
+    assert rc == 0, err
+    card = (tmp_path / "x0t.md").read_text()
+    assert "--votes 3 --temperature 0.5 --hot-after 3" in card and "3rd visit" in card
+    rc, _, err = run(capsys, "export", str(x0), "--out", str(tmp_path / "x0b.npz"), "--temperature", "-1")
+    assert rc == 1 and "temperature" in err
     rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config", "test",
                      "--steps", "2", "--set", "nosuch=1")
     assert rc == 1 and "nosuch" in err

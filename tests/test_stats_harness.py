@@ -66,6 +66,7 @@ def test_evaluate_writes_outputs(tmp_path):
         assert len(p["episodes"]) == 3 and {"map", "distance_m", "steps", "success"} <= set(p["episodes"][0])
         d = [e["distance_m"] for e in p["episodes"]]
         assert p["mean_m"] == pytest.approx(np.mean(d), abs=1e-3)
+        assert p["description"] and p["options"] == {}  # what ran, for whoever reads the file later
         # a 6-step cap cannot finish: failures are counted, not dropped
         assert p["success_rate"] == 0.0 and all(e["steps"] == 6 for e in p["episodes"])
     table = (tmp_path / "table.md").read_text()

@@ -216,7 +216,7 @@ def test_export_roundtrip_and_refusals(tiny_corpus, tmp_path):
     assert "temperature" not in load_dare(str(f5), TINY).description
     assert OnboardPlanner.from_file(ft).temperature == 0.5 and OnboardPlanner.from_file(f5).temperature == 1.0
     fh = export_params(params, mc, TINY, tmp_path / "wh.npz", temperature=0.5, hot_after=3)
-    assert "3. visit" in load_dare(str(fh), TINY).description and "visit" not in load_dare(str(ft), TINY).description
+    assert "3rd visit" in load_dare(str(fh), TINY).description and "visit" not in load_dare(str(ft), TINY).description
     assert OnboardPlanner.from_file(fh).hot_after == 3 and OnboardPlanner.from_file(ft).hot_after == 0
     for bad in (-0.5, float("nan"), "warm"):
         with pytest.raises(DareError, match="temperature"):

@@ -91,7 +91,9 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
                 raise DareError(f"{pname}: more frontier points than max_frontiers={cfg.max_frontiers} on "
                                 f"{', '.join(bad)}; rerun with a larger --max-frontiers")
             d = res["distance_m"]
+            opts = {k: v for k, v in (planner_options or {}).get(pname, {}).items() if v is not None}
             results["planners"][pname] = {
+                "description": planner.description, "options": opts,
                 "mean_m": float(d.mean()), "std_m": float(d.std()),
                 "success_rate": float(res["success"].mean()),
                 "mean_steps": float(res["steps"].mean()),

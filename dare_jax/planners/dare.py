@@ -50,6 +50,12 @@ class DareState:
     visits: jax.Array  # int32[n_nodes] times the robot stood on each lattice slot (at act)
 
 
+def ordinal(n: int) -> str:
+    """1st, 2nd, 3rd, 4th, ..., 11th, 12th, 13th, 21st."""
+    suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+    return f"{n}{suffix}"
+
+
 def fallback_choice(hops: jax.Array, edges: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Neighbour index best matching the first 3 hops' directions among the robot's edges."""
     off = jnp.asarray(lattice.neighbour_offsets(cfg), jnp.float32)  # [K, (dj, di)]
@@ -154,7 +160,7 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
 
     vote = (f", majority of {votes} samples" if votes > 1 else "") + \
         (f", temperature {temperature:g}" if temperature != 1.0 else "") + \
-        (f" (1 from the {hot_after}. visit of a node)" if hot_after and temperature != 1.0 else "")
+        (f" (1 from a node's {ordinal(hot_after)} visit)" if hot_after and temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,
                    description=f"DARE diffusion policy ({sampler}, "
                                f"{steps if sampler == 'ddim' else mc.diffusion_steps} steps{vote})")

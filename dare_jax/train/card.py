@@ -93,6 +93,17 @@ def evaluation_section(eval_results: Path | None) -> list[str]:
     return ["## Evaluation", "", markdown_table(json.loads(Path(eval_results).read_text())).rstrip("\n"), ""]
 
 
+def _temperature_note(meta: dict) -> str:
+    t = 1.0 if meta.get("temperature") is None else float(meta["temperature"])
+    h = int(meta.get("hot_after") or 0)
+    if t == 1.0:
+        return ""
+    from dare_jax.planners.dare import ordinal
+
+    hot = f", 1 from a node's {ordinal(h)} visit" if h else ""
+    return f", initial noise x {t:g} (temperature{hot}; not in the paper)"
+
+
 def _is_takeover(meta: dict) -> bool:
     return bool(meta.get("takeover")) or any(x.get("meta", {}).get("takeover") for x in meta.get("merged", []))
 
@@ -121,7 +132,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
         f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
         f"| sampler | DDIM, {mc['ddim_steps']} steps"
-        f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'} |",
+        f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'}"
+        f"{_temperature_note(meta)} |",
         f"| samples seen | {meta['step'] * tc['batch_size']}"
         f"{' (this run; plus those of the model it started from)' if cfg.get('init') else ''} |",
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
@@ -141,7 +153,9 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
               f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
               f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop",
               f"dare-jax export {run} --out {weights} --which {meta['which']}"
-              f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}", "```", ""]
+              f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
+              f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
+              f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path
