@@ -170,8 +170,8 @@ def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | 
               votes: int | None = None, temperature: float | None = None,
               hot_after: int | None = None) -> Planner:
     """A DARE planner with weights from an exported ``.npz`` or a training RUN folder;
-    ``votes`` and ``temperature`` None take the file's recommendation (``export --votes``,
-    ``--temperature``; 1 and 1 for a RUN)."""
+    ``votes``, ``temperature`` and ``hot_after`` None take the file's recommendation
+    (``export --votes --temperature --hot-after``; 1, 1 and 0 for a RUN and older files)."""
     from dare_jax.model.export import check_temperature, file_hot_after, file_temperature, file_votes, load_weights
 
     mc, params, manifest = load_weights(weights, cfg)
