@@ -1,5 +1,6 @@
 """Whole episodes with the onboard (NumPy-only) DARE planner on the JAX simulator, beside
-the JAX DARE planner with the same weights on the same map.
+the JAX DARE planner with the same weights on the same map (both with the weight file's
+sampler defaults: votes, temperature, hot-after).
 
 Each step the simulator's belief (-1 unknown / 0 free / 1 occupied) goes to
 ``OnboardPlanner.plan`` as an OccupancyGrid (-1 / 0 / 100) with the map's origin (start
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
     from dare_jax.maps.sources import resolve_maps
     from dare_jax.model.export import load_weights
     from dare_jax.planners import get_planner
-    from dare_jax.planners.dare import make_dare
+    from dare_jax.planners.dare import load_dare
 
     cfg = EnvConfig()
     max_steps = a.max_steps or cfg.max_steps
@@ -116,7 +117,8 @@ def main(argv=None) -> int:
             from dare_jax.onboard.bench import _fresh_weights
 
             weights = _fresh_weights(a.config, cfg, Path(tmp) / "fresh.npz", a.seed)
-        mc, params, manifest = load_weights(weights, cfg)
+        _, _, manifest = load_weights(weights, cfg)
+        jax_dare = load_dare(str(weights), cfg)  # the file's sampler defaults, as the onboard planner
         t0 = time.perf_counter()
         onboard = onboard_episode(weights, free[0], start[0], cfg, a.seed, max_steps)
         onboard["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -124,8 +126,7 @@ def main(argv=None) -> int:
            "weights": str(a.weights) if a.weights else f"fresh {a.config} (untrained)",
            "trained": bool(manifest.get("meta", {}).get("step")), "onboard": onboard}
     if not a.skip_jax:
-        out["jax_dare"] = jax_episode(make_dare(mc, cfg).with_params(params), free[0], start[0], cfg, a.seed,
-                                      max_steps)
+        out["jax_dare"] = jax_episode(jax_dare, free[0], start[0], cfg, a.seed, max_steps)
     out["nearest"] = jax_episode(get_planner("nearest", cfg), free[0], start[0], cfg, a.seed, max_steps)
     print(json.dumps(out, indent=1))
     for name in ("onboard", "jax_dare", "nearest"):
