@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import jax
@@ -13,21 +12,19 @@ from dare_jax.config import EnvConfig
 from dare_jax.errors import DareError
 from dare_jax.model.config import ModelConfig
 from dare_jax.model.schedule import cosine_schedule
-from dare_jax.onboard.weights import WeightsError, flatten, read_weights, unflatten, write_weights
+from dare_jax.onboard.weights import (SamplerError, WeightsError, flatten, read_weights, sampler_settings, unflatten,
+                                      write_weights)
 
 # EnvConfig fields the policy's inputs depend on: a mismatch makes the weights meaningless
 GRAPH_FIELDS = ("neighbour_radius",)
 
 
-def check_temperature(temperature) -> float:
-    """The scale of DDIM's initial noise as a float, or a DareError naming the bad value."""
+def checked_sampler(schedule: dict | None = None, votes=None, temperature=None, hot_after=None) -> tuple[int, float, int]:
+    """``onboard.weights.sampler_settings`` with a DareError naming the bad setting."""
     try:
-        t = float(temperature)
-    except (TypeError, ValueError):
-        raise DareError(f"temperature must be a number >= 0, got {temperature!r}") from None
-    if not (math.isfinite(t) and t >= 0):
-        raise DareError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), got {t}")
-    return t
+        return sampler_settings(schedule, votes, temperature, hot_after)
+    except SamplerError as e:
+        raise DareError(str(e)) from None
 
 
 def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> dict:
@@ -35,30 +32,11 @@ def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, h
     sequences sampled per plan, majority executed), ``temperature`` (the scale of DDIM's
     initial noise) and ``hot_after`` (temperature 1 from the N-th visit of a node; 0 never);
     the last three are the planners' defaults for this file."""
-    if int(votes) < 1:
-        raise DareError(f"votes must be >= 1, got {votes}")
-    if int(hot_after) < 0:
-        raise DareError(f"hot_after must be >= 0 (0: never), got {hot_after}")
+    votes, temperature, hot_after = checked_sampler(None, votes, temperature, hot_after)
     s = cosine_schedule(mc.diffusion_steps)
     return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
-            "votes": int(votes), "temperature": check_temperature(temperature), "hot_after": int(hot_after),
+            "votes": votes, "temperature": temperature, "hot_after": hot_after,
             "alphas_cumprod": s["alphas_cumprod"].tolist()}
-
-
-def file_votes(manifest: dict | None) -> int:
-    """The votes a weight file recommends (1 for files written before votes existed, and RUN folders)."""
-    return int(((manifest or {}).get("schedule") or {}).get("votes", 1))
-
-
-def file_temperature(manifest: dict | None) -> float:
-    """The temperature a weight file recommends (1, the trained sampler, for files written
-    before temperature existed, and RUN folders)."""
-    return check_temperature(((manifest or {}).get("schedule") or {}).get("temperature", 1.0))
-
-
-def file_hot_after(manifest: dict | None) -> int:
-    """The visit count from which a weight file's planners sample at temperature 1 (0: never)."""
-    return int(((manifest or {}).get("schedule") or {}).get("hot_after", 0))
 
 
 def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1,

@@ -33,7 +33,7 @@ from dare_jax.model.config import ModelConfig
 from dare_jax.onboard.graph import (FREE, OCCUPIED, UNKNOWN, GraphSettings, OnboardError, build_graph,
                                     static_tables)
 from dare_jax.onboard.model import Policy, decode_hops
-from dare_jax.onboard.weights import WeightsError, read_weights, unflatten
+from dare_jax.onboard.weights import SamplerError, WeightsError, read_weights, sampler_settings, unflatten
 
 __all__ = ["OnboardPlanner", "OnboardError", "OnboardWeightsError", "occupancy_to_belief"]
 
@@ -88,20 +88,11 @@ class OnboardPlanner:
             raise
         except Exception as e:  # noqa: BLE001 - any mismatch of arrays and manifest
             raise OnboardWeightsError(f"the weights do not fit their manifest ({type(e).__name__}: {e})") from None
-        self.votes = int(manifest["schedule"].get("votes", 1) if votes is None else votes)
-        if self.votes < 1:
-            raise OnboardError(f"votes must be >= 1, got {votes}")
-        t = manifest["schedule"].get("temperature", 1.0) if temperature is None else temperature
         try:
-            self.temperature = float(t)
-        except (TypeError, ValueError):
-            raise OnboardError(f"temperature must be a number >= 0, got {t!r}") from None
-        if not (math.isfinite(self.temperature) and self.temperature >= 0):
-            raise OnboardError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), "
-                               f"got {self.temperature}")
-        self.hot_after = int(manifest["schedule"].get("hot_after", 0) if hot_after is None else hot_after)
-        if self.hot_after < 0:
-            raise OnboardError(f"hot_after must be >= 0 (0: never), got {hot_after}")
+            self.votes, self.temperature, self.hot_after = sampler_settings(manifest["schedule"], votes, temperature,
+                                                                            hot_after)
+        except SamplerError as e:
+            raise OnboardError(str(e)) from None
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
             raise OnboardWeightsError(f"model action_dim {self.mc.action_dim} does not fit neighbour_radius "

@@ -7,7 +7,8 @@ and ``__manifest__``: the UTF-8 JSON manifest as a uint8 array::
     version         FORMAT_VERSION
     model           ModelConfig fields
     graph           the EnvConfig the policy was trained on (cell size, node resolution, ...)
-    schedule        {"kind": "squaredcos_cap_v2", "steps": K, "alphas_cumprod": [...]}
+    schedule        {"kind": "squaredcos_cap_v2", "steps": K, "alphas_cumprod": [...], "ddim_steps",
+                    and the planners' defaults "votes", "temperature", "hot_after"}
     actions         how the 10 values decode to a hop
     checksum        sha256 over the arrays (name, dtype, shape, bytes; names sorted)
     meta            free-form: run, step, samples seen, validation loss, ...
@@ -32,6 +33,31 @@ MANIFEST_KEY = "__manifest__"
 
 class WeightsError(ValueError):
     """An exported weight file that cannot be used (wrong format, version or checksum)."""
+
+
+class SamplerError(ValueError):
+    """A sampler setting (votes, temperature, hot_after) out of range."""
+
+
+def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_after=None) -> tuple[int, float, int]:
+    """The planners' sampler settings (votes, temperature, hot_after): each value given, else
+    the weight file's ``schedule`` default (1, 1.0 and 0 for files written before it and for
+    none), checked; ``SamplerError`` names a bad one. Shared by the JAX and onboard planners."""
+    schedule = schedule or {}
+    votes = schedule.get("votes", 1) if votes is None else votes
+    temperature = schedule.get("temperature", 1.0) if temperature is None else temperature
+    hot_after = schedule.get("hot_after", 0) if hot_after is None else hot_after
+    if int(votes) < 1:
+        raise SamplerError(f"votes must be >= 1, got {votes}")
+    try:
+        t = float(temperature)
+    except (TypeError, ValueError):
+        raise SamplerError(f"temperature must be a number >= 0, got {temperature!r}") from None
+    if not (np.isfinite(t) and t >= 0):
+        raise SamplerError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), got {t}")
+    if int(hot_after) < 0:
+        raise SamplerError(f"hot_after must be >= 0 (0: never), got {hot_after}")
+    return int(votes), t, int(hot_after)
 
 
 def checksum(arrays: dict[str, np.ndarray]) -> str:

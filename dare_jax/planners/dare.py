@@ -105,15 +105,9 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
               votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> Planner:
     """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
     from dare_jax.errors import DareError
+    from dare_jax.model.export import checked_sampler
 
-    if votes < 1:
-        raise DareError(f"votes must be >= 1, got {votes}")
-    from dare_jax.model.export import check_temperature
-
-    temperature = check_temperature(temperature)
-    if int(hot_after) < 0:
-        raise DareError(f"hot_after must be >= 0 (0: never), got {hot_after}")
-    hot_after = int(hot_after)
+    votes, temperature, hot_after = checked_sampler(None, votes, temperature, hot_after)
     if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
     steps = mc.ddim_steps if steps is None else int(steps)
@@ -172,12 +166,10 @@ def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | 
     """A DARE planner with weights from an exported ``.npz`` or a training RUN folder;
     ``votes``, ``temperature`` and ``hot_after`` None take the file's recommendation
     (``export --votes --temperature --hot-after``; 1, 1 and 0 for a RUN and older files)."""
-    from dare_jax.model.export import check_temperature, file_hot_after, file_temperature, file_votes, load_weights
+    from dare_jax.model.export import checked_sampler, load_weights
 
     mc, params, manifest = load_weights(weights, cfg)
-    votes = file_votes(manifest) if votes is None else int(votes)
-    temperature = file_temperature(manifest) if temperature is None else check_temperature(temperature)
-    hot_after = file_hot_after(manifest) if hot_after is None else int(hot_after)
+    votes, temperature, hot_after = checked_sampler((manifest or {}).get("schedule"), votes, temperature, hot_after)
     return make_dare(mc, cfg, sampler, steps, votes, temperature, hot_after).with_params(params)
 
 
