@@ -110,11 +110,15 @@ def test_command_table_is_the_help(capsys):
     assert rc == 0
     assert out.splitlines()[0] == ("usage: dare-jax {bench,maps,demo,demos,evaluate,export,export-rl,sweep,"
                                    "train,train-rl} ...")
-    listed = {line[:19].strip(): line[19:] for line in out.splitlines()[2:]}
+    assert out.splitlines()[1] == "       dare-jax --version"
+    listed = {line[:19].strip(): line[19:] for line in out.splitlines()[3:]}
     assert set(listed) == EXPECTED_COMMANDS
     assert all(listed[c.words] == c.summary and c.summary for c in COMMANDS)
     rc, out, _ = run(capsys)
     assert rc == 2 and "bench onboard" in out
+    from dare_jax import __version__
+
+    assert run(capsys, "--version")[:2] == (0, f"dare-jax {__version__}\n")
 
 
 def test_broken_command_module_is_an_import_error():
@@ -140,7 +144,7 @@ def test_main_sets_up_jax_once_before_the_command(monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(runtime, "enable_compilation_cache", lambda: calls.append("cache"))
 
-    def probe(n: int = 0) -> None:
+    def probe(n: int = 1) -> None:
         """A JAX command."""
         calls.append(f"run {n}")
 
@@ -156,7 +160,7 @@ def test_main_sets_up_jax_once_before_the_command(monkeypatch, capsys):
     calls.clear()
     assert main(["probe", "light"]) == 0 and calls == ["light"]
     calls.clear()
-    assert main(["probes", "heavy"]) == 0 and calls == ["cache", "run 0"]
+    assert main(["probes", "heavy"]) == 0 and calls == ["cache", "run 1"]
     calls.clear()
     with pytest.raises(SystemExit):
         main(["probe", "--help"])
@@ -188,8 +192,8 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     assert json.loads(out)["step"] == 2 and (tmp_path / "x0.npz").is_file()
     rc, _, err = run(capsys, "export", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.npz"))
     assert rc == 1 and "not a training run folder" in err
-    rc, _, err = run(capsys, "evaluate", "--planners", "dare", "--maps", "generated:1:0")
-    assert rc == 1 and "needs weights" in err
+    rc, _, err = run(capsys, "evaluate", "--planners", "dare", "--maps", "generated:1:0", "--weights", "ariadne=x")
+    assert rc == 1 and "not in --planners" in err
     card = (tmp_path / "x0.md").read_text()  # the card's command remakes this run
     assert "--steps 2 --batch 4 --set" in card and "prediction=sample" in card and "dropout=0" in card
     assert "open-loop hop accuracy" in card
@@ -262,3 +266,76 @@ def test_compilation_cache_env(tmp_path, monkeypatch):
     finally:  # the suite's own cache setting (conftest) for the tests after this one
         jax.config.update("jax_enable_compilation_cache", enabled)
         jax.config.update("jax_compilation_cache_dir", folder)
+
+
+def test_every_numeric_flag_has_a_range():
+    from dare_jax.cli.commands import COMMANDS
+    from dare_jax.cli.flags import RANGES, numeric_params
+
+    missing = {c.words: [n for n in numeric_params(c.run) if n not in RANGES] for c in COMMANDS}
+    assert not {k: v for k, v in missing.items() if v}, missing
+    assert numeric_params(COMMANDS[0].run)  # the walk sees numbers (maps generate --n)
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (("evaluate", "--limit", "0"), "--limit must be >= 1, got 0"),
+    (("evaluate", "--limit", "-1"), "--limit must be >= 1, got -1"),
+    (("maps", "info", "MAPS", "--limit", "-1"), "--limit must be >= 1, got -1"),
+    (("evaluate", "--batch", "0"), "--batch must be >= 1"),
+    (("evaluate", "--batch", "-2"), "--batch must be >= 1"),
+    (("evaluate", "--max-steps", "99999999999"), "--max-steps must be <= 10000"),
+    (("evaluate", "--temperature", "nan"), "--temperature must be a finite number"),
+    (("demos", "--batch", "0", "--out", "CORPUS"), "--batch must be >= 1"),
+    (("demos", "--max-steps", "0", "--out", "CORPUS"), "--max-steps must be >= 1"),
+    (("demos", "--limit", "0", "--out", "CORPUS"), "--limit must be >= 1"),
+    (("demos", "--limit-maps", "0", "--out", "CORPUS"), "--limit must be >= 1"),
+    (("train", "--data", "CORPUS", "--out", "RUN", "--lr", "0"), "--lr must be > 0"),
+    (("bench", "env", "--batch", "64", "0"), "--batch must be >= 1, got 0"),
+    (("export", "RUN", "--votes", "0"), "--votes must be >= 1"),
+    (("maps", "generate", "--n", "0"), "--n must be >= 1"),
+])
+def test_numeric_flags_out_of_range_are_one_line(capsys, tmp_path, dare_maps_dir, argv, flag):
+    """Every out-of-range number stops the command before it does anything, with one line."""
+    subst = {"MAPS": str(dare_maps_dir), "CORPUS": str(tmp_path / "corpus"), "RUN": str(tmp_path / "run")}
+    rc, out, err = run(capsys, *[subst.get(a, a) for a in argv])
+    lines = err.strip().splitlines()
+    assert rc == 1 and len(lines) == 1 and lines[0].startswith(f"dare-jax: error: {flag}"), err
+    assert not (tmp_path / "corpus").exists() and not (tmp_path / "run").exists()  # nothing written
+
+
+def test_every_command_that_runs_episodes_caps_them_at_the_same_step():
+    import inspect
+
+    from dare_jax.cli.commands import COMMANDS
+    from dare_jax.core.config import STEP_CAP
+
+    caps = {c.words: inspect.signature(c.run).parameters["max_steps"].default
+            for c in COMMANDS if "max_steps" in inspect.signature(c.run).parameters}
+    assert {"evaluate", "demos", "bench planners", "bench expert"} <= set(caps)
+    assert set(caps.values()) == {STEP_CAP} == {256}, caps
+
+
+def test_weights_per_planner():
+    from dare_jax.cli.evaluate import weights_by_planner as w
+    from dare_jax.core.errors import DareError
+
+    both = ["tare", "dare", "ariadne"]
+    assert w(("dare=a.npz", "ariadne=runs/rl"), both) == {"dare": "a.npz", "ariadne": "runs/rl"}
+    assert w((), both) == {}  # both run their shipped files
+    assert w(("runs/x=1",), ["dare"]) == {"dare": "runs/x=1"}  # a bare path may hold "="
+    assert w(("a.npz",), ["nearest", "ariadne"]) == {"ariadne": "a.npz"}
+    for items, planners, msg in ((("a.npz",), both, "two learned"), (("a.npz",), ["tare"], "no learned"),
+                                 (("dare=a", "dare=b"), both, "twice"), (("tare=a",), both, "not a learned"),
+                                 (("dare=a",), ["ariadne"], "not in --planners")):
+        with pytest.raises(DareError, match=msg):
+            w(items, planners)
+
+
+def test_learned_planners_default_to_the_shipped_weights():
+    from dare_jax.core.config import EnvConfig
+    from dare_jax.core.shipped import shipped_weights
+    from dare_jax.evaluation.registry import get_planner
+
+    cfg = EnvConfig()
+    assert get_planner("dare", cfg).description == get_planner("dare", cfg, weights=str(shipped_weights("dare"))).description
+    assert get_planner("ariadne", cfg).description

@@ -69,8 +69,10 @@ def test_evaluate_writes_outputs(tmp_path):
         assert p["description"] and p["options"] == {}  # what ran, for whoever reads the file later
         # a 6-step cap cannot finish: failures are counted, not dropped
         assert p["success_rate"] == 0.0 and all(e["steps"] == 6 for e in p["episodes"])
+        assert p["capped"] == 3 and all(e["capped"] for e in p["episodes"])  # marked, not "distance to finish"
     table = (tmp_path / "table.md").read_text()
     assert "nearest" in table and "win rate" in table
+    assert "(3 capped)" in table and "not the distance to finish" in table
     assert (tmp_path / "distances.png").stat().st_size > 1000
     assert (tmp_path / "gifs" / "nearest" / "gen0_0.gif").stat().st_size > 1000
     assert data["config"]["max_steps"] == 6 and res["config"]["n_maps"] == 3

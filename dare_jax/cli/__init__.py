@@ -21,6 +21,7 @@ import sys
 import tyro
 
 from dare_jax.cli.commands import Command, first_words, groups, top_level, usage
+from dare_jax.cli.flags import checked
 from dare_jax.core.errors import DareError
 from dare_jax.runs.runtime import configure_cpu_devices
 
@@ -55,6 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in HELP_FLAGS:
         print(usage())
         return 0 if argv else 2
+    if argv[0] == "--version":
+        from dare_jax import __version__
+
+        print(f"dare-jax {__version__}")
+        return 0
     head, rest = argv[0], argv[1:]
     top, grouped = top_level(), groups()
     try:
@@ -62,18 +68,18 @@ def main(argv: list[str] | None = None) -> int:
             command = grouped[head].get(rest[0]) if rest else None
             if command is not None and not _asks_help(rest[1:]):
                 _setup(command)
-            tyro.extras.subcommand_cli_from_dict({n: c.run for n, c in grouped[head].items()},
+            tyro.extras.subcommand_cli_from_dict({n: checked(c.run) for n, c in grouped[head].items()},
                                                  prog=f"dare-jax {head}", args=rest)
         elif head in grouped and rest and rest[0] in grouped[head]:  # "demos info" beside "demos"
             command = grouped[head][rest[0]]
             if not _asks_help(rest[1:]):
                 _setup(command)
-            tyro.cli(command.run, prog=f"dare-jax {head} {rest[0]}", args=rest[1:])
+            tyro.cli(checked(command.run), prog=f"dare-jax {head} {rest[0]}", args=rest[1:])
         elif head in top:
             command = top[head]
             if not _asks_help(rest):
                 _setup(command)
-            tyro.cli(command.run, prog=f"dare-jax {head}", args=rest)
+            tyro.cli(checked(command.run), prog=f"dare-jax {head}", args=rest)
         else:
             print(f"dare-jax: unknown command {head!r}; choose from {', '.join(first_words())}", file=sys.stderr)
             return 2

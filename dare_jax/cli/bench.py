@@ -13,6 +13,8 @@ from typing import Annotated
 
 import tyro
 
+from dare_jax.core.config import STEP_CAP
+
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -27,7 +29,7 @@ def env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
 
 
 def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps: str = "generated:64:0",
-             max_steps: int = 256, seed: int = 0,
+             max_steps: int = STEP_CAP, seed: int = 0,
              json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """Episodes per second per planner at one batch, beside the graph step alone."""
     from dare_jax.evaluation.bench import bench_planners as run
@@ -37,7 +39,7 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
     print(json.dumps(res, indent=None if json_out else 2))
 
 
-def expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int = 256, seed: int = 0,
+def expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int = STEP_CAP, seed: int = 0,
            json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """Ground-truth planner: episodes per hour and seconds per planning step (batched)."""
     from dare_jax.evaluation.bench import bench_planners

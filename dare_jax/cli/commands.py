@@ -93,6 +93,6 @@ def usage() -> str:
     for name in sorted(top):
         rows += [top[name], *grouped.get(name, {}).values()]
     width = max(16, *(len(c.words) for c in rows))
-    lines = ["usage: dare-jax {" + ",".join(first_words()) + "} ...", ""]
+    lines = ["usage: dare-jax {" + ",".join(first_words()) + "} ...", "       dare-jax --version", ""]
     lines += [f"  {c.words:{width}s} {c.summary}" for c in rows]
     return "\n".join(lines)

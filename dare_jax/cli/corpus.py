@@ -8,12 +8,14 @@ from typing import Annotated
 
 import tyro
 
+from dare_jax.core.config import STEP_CAP
 from dare_jax.core.errors import DareError
 
 
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
-          shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = 256,
-          random_start: bool = True, shard_episodes: int = 64, limit_maps: int | None = None,
+          shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = STEP_CAP,
+          random_start: bool = True, shard_episodes: int = 64,
+          limit: Annotated[int | None, tyro.conf.arg(aliases=("--limit-maps",))] = None,
           skip_maps: int = 0, first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64,
           sensor_footprint: int = 1) -> None:
     """Generate (or resume) a demonstration corpus with the ground-truth planner.
@@ -27,6 +29,24 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
     each episode for a random 1..``--takeover-max`` steps, the ground-truth planner
     finishes it, and only its steps are stored. ``--first-episode N`` offsets the episode
     indices, so the corpus can train beside another one (indices must be disjoint).
+
+    Args:
+        maps: a folder of DARE map PNGs, one PNG, or ``generated:N:SEED``.
+        episodes: episodes to generate (episode i runs on map i mod the number of maps).
+        seed: seed of the episodes (starts and planner noise); same seed, same corpus.
+        out: the corpus folder (resumable: a rerun continues where it stopped).
+        shard: ``i/N``: this process writes shard i of N (one per machine; merge them).
+        workers: W processes on this machine, one shard each, merged into OUT.
+        batch: episodes rolled out together.
+        max_steps: the step cap of an episode (a capped episode is recorded as failed).
+        random_start: start each episode at a random free cell (else at the map's start).
+        shard_episodes: episodes per shard file.
+        limit: use the first N maps (after ``--skip-maps``).
+        skip_maps: leave out the first N maps (the evaluation stand-ins).
+        first_episode: index of the first episode.
+        takeover: DARE weights (an .npz or a RUN folder) that drive the start of each episode.
+        takeover_max: DARE drives a random 1..N steps before the ground truth takes over.
+        sensor_footprint: 1 the documented lidar, 3 the authors' earlier 3 x 3 patch.
     """
     if episodes <= 0:
         raise DareError(f"--episodes must be positive, got {episodes}")
@@ -39,8 +59,8 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
         args = ["--maps", maps, "--episodes", str(episodes), "--seed", str(seed), "--batch", str(batch),
                 "--max-steps", str(max_steps), "--shard-episodes", str(shard_episodes),
                 "--random-start" if random_start else "--no-random-start"]
-        if limit_maps is not None:
-            args += ["--limit-maps", str(limit_maps)]
+        if limit is not None:
+            args += ["--limit", str(limit)]
         if skip_maps:
             args += ["--skip-maps", str(skip_maps)]
         if first_episode:
@@ -56,7 +76,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
 
     res = generate(maps, episodes, seed, out, EnvConfig(max_steps=max_steps, sensor_footprint=sensor_footprint),
                    shard=shard, batch=batch,
-                   random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit_maps,
+                   random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit,
                    skip_maps=skip_maps, first_episode=first_episode, takeover=takeover, takeover_max=takeover_max,
                    load_weights=load_weights)
     print(json.dumps(res))
@@ -64,7 +84,12 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
 
 def info(corpus: tyro.conf.Positional[list[Path]],
          json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Counts and statistics of one or more corpus folders."""
+    """Counts and statistics of one or more corpus folders.
+
+    Args:
+        corpus: corpus folders.
+        json_out: one JSON line instead of indented JSON.
+    """
     from dare_jax.data.info import corpus_info
 
     print(json.dumps(corpus_info(corpus), indent=None if json_out else 2))

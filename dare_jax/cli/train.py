@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
+from dare_jax.cli.flags import Preset, RLPreset
 from dare_jax.core.errors import DareError
 
 
@@ -26,7 +28,7 @@ def parse_overrides(items) -> dict:
     return out
 
 
-def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = None, seed: int = 0,
+def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None = None, seed: int = 0,
           resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
           rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = (),
           init: str | None = None) -> None:
@@ -42,7 +44,22 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
 
     Data-parallel over all devices (``DARE_JAX_CPU_DEVICES=N`` splits the CPU; on several
     hosts launch one process per host with ``DARE_JAX_DISTRIBUTED=1`` and JAX's usual
-    coordinator variables). ``--stop-at N`` ends the session at step N of a ``--steps`` schedule.
+    coordinator variables).
+
+    Args:
+        data: corpus folders (``demos`` output); several train together.
+        out: the run folder (config, checkpoints, metrics, TensorBoard logs).
+        config: the model and training preset.
+        steps: training steps of the schedule (unset: the preset's).
+        seed: seed of the initial weights, the data order and the noise.
+        resume: continue the run in OUT from its newest intact checkpoint.
+        lr: peak learning rate (unset: the preset's).
+        batch: samples per step (unset: the preset's).
+        stop_at: end this session at step N of the ``--steps`` schedule (resume later).
+        rollout_maps: maps of the closed-loop checks during training (default: generated maps).
+        rollout_every: steps between closed-loop checks (0: none; default: the preset's).
+        set: FIELD=VALUE overrides of model or training config fields.
+        init: start from these weights (an exported .npz or a RUN folder).
     """
     from dare_jax.runs.runtime import maybe_initialize_distributed
     from dare_jax.train.loop import RunSpec
@@ -63,7 +80,12 @@ def train(data: list[Path], out: Path, config: str = "cpu", steps: int | None = 
 
 
 def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
-    """Run a grid of training runs from a sweep file (runs sharing shapes train under one jit)."""
+    """Run a grid of training runs from a sweep file (runs sharing shapes train under one jit).
+
+    Args:
+        file: the sweep file (JSON: config, data, grid, ...; ``"kind": "ariadne"`` for RL runs).
+        out: the sweep folder (unset: the file's ``out``).
+    """
     from dare_jax.runs.sweep import load_sweep, sweep_folder
 
     spec = load_sweep(file)
@@ -80,7 +102,7 @@ def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
 
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
-           which: str = "best", card: bool = True, eval_results: Path | None = None, votes: int = 1,
+           which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None, votes: int = 1,
            temperature: float = 1.0, hot_after: int = 0) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
@@ -91,13 +113,24 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
 
     Also writes a model card beside it (OUT with .md: corpus, config, steps, samples seen,
     hardware, wall time, validation loss, the commands; ``--eval-results results.json``
-    adds an evaluation table)."""
+    adds an evaluation table).
+
+    Args:
+        run: the training run folder.
+        out: the weight file to write.
+        ema: export the EMA weights (the default) or the raw ones.
+        which: the checkpoint: best by validation loss (the latest when the run has no
+            validation episodes, said on stderr), or the latest.
+        card: write the model card beside OUT.
+        eval_results: an ``evaluate`` results.json whose table goes into the card.
+        votes: the planners' default number of sampled plans per step.
+        temperature: the planners' default scale of DDIM's initial noise.
+        hot_after: the planners' default visit from which a node is sampled at temperature 1.
+    """
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import read_run_config
     from dare_jax.train.weights import load_run_params
 
-    if which not in ("best", "latest"):
-        raise DareError(f"--which must be best or latest, got {which!r}")
     mc, params, info = load_run_params(run, None, which=which, ema=ema)
     if info.get("which_note"):
         print(f"dare-jax: export --which {which}: {info['which_note']}", file=sys.stderr)
@@ -115,13 +148,24 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     print(json.dumps({"out": str(path), "bytes": path.stat().st_size, **meta}))
 
 
-def train_rl(out: Path, config: str = "cpu", steps: int = 1000, seed: int = 0, maps: str | None = None,
+def train_rl(out: Path, config: RLPreset = "cpu", steps: int = 1000, seed: int = 0, maps: str | None = None,
              skip_maps: int = 0, resume: bool = False, stop_at: int | None = None, set: tuple[str, ...] = ()) -> None:
     """Train the ARiADNE baseline (discrete SAC, ``--config paper|cpu|test``); resumable with ``--resume``.
 
     ``--steps`` counts iterations (each: every environment hops ``collect_steps`` times, then
-    ``updates`` SAC updates); ``--maps`` a map spec (default: the preset's); ``--set
+    ``updates`` SAC updates); ``--maps`` a map spec (unset: the preset's); ``--set
     FIELD=VALUE ...`` overrides RLConfig fields; ``--stop-at N`` ends the session at iteration N.
+
+    Args:
+        out: the run folder.
+        config: the RL preset.
+        steps: training iterations.
+        seed: seed of the weights, the maps' order and the exploration.
+        maps: map spec of the training episodes (unset: the preset's).
+        skip_maps: leave out the first N maps (the evaluation stand-ins).
+        resume: continue the run in OUT from its latest checkpoint.
+        stop_at: end this session at iteration N.
+        set: FIELD=VALUE overrides of RLConfig fields.
     """
     from dare_jax.rl.loop import train_rl as run
 
@@ -135,7 +179,14 @@ def export_rl(run: tyro.conf.Positional[Path], out: Path = Path("ariadne.npz"), 
     """Export a ``train-rl`` run's policy (latest checkpoint) to a NumPy .npz, with a model card beside it.
 
     The card is OUT with .md; ``--eval-results results.json`` adds the evaluation table.
-    ``dare-jax evaluate --planners ariadne --weights OUT`` runs it."""
+    ``dare-jax evaluate --planners ariadne --weights ariadne=OUT`` runs it.
+
+    Args:
+        run: the ``train-rl`` run folder.
+        out: the weight file to write.
+        card: write the model card beside OUT.
+        eval_results: an ``evaluate`` results.json whose table goes into the card.
+    """
     from dare_jax.rl.export import export_policy, write_card
 
     path, meta = export_policy(run, out)

@@ -10,6 +10,12 @@ import dataclasses
 import math
 
 
+# The step cap of evaluation, demonstrations and the benches (the default of every command
+# that runs episodes): Nearest, the longest of the classical planners, needs about 150 steps
+# on the authors' maps, so a lower cap would turn its episodes into capped ones.
+STEP_CAP = 256
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """World, sensor, frontier and episode settings (docs/semantics.md)."""

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dare_jax.core.config import EnvConfig
+from dare_jax.core.config import EnvConfig, STEP_CAP
 from dare_jax.env import env as E
 from dare_jax.graph.observation import observe
 from dare_jax.maps.sources import resolve_maps
@@ -83,7 +83,7 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
 
 
 def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int = 64,
-                   maps: str = "generated:64:0", max_steps: int = 256, seed: int = 0,
+                   maps: str = "generated:64:0", max_steps: int = STEP_CAP, seed: int = 0,
                    cfg: EnvConfig | None = None) -> dict:
     """Episodes per second per planner at one batch (full episodes, compile excluded),
     beside the cost of the env step alone (Nearest action, graph included)."""

@@ -96,12 +96,15 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
                 "description": planner.description, "options": opts,
                 "mean_m": float(d.mean()), "std_m": float(d.std()),
                 "success_rate": float(res["success"].mean()),
+                # an episode that did not finish ran into the step cap: its distance is not
+                # "distance to finish", and the table and chart say how many there are
+                "capped": int((~res["success"]).sum()),
                 "mean_steps": float(res["steps"].mean()),
                 "refused_actions": int(res["refused"].sum()),
                 "wall_s": round(wall, 2), "episodes_per_s": round(len(names) / wall, 3),
                 "paper_m": PAPER_TABLE_I.get(pname),
                 "episodes": [{"map": names[i], "distance_m": round(float(d[i]), 3), "steps": int(res["steps"][i]),
-                              "success": bool(res["success"][i])} for i in range(len(names))],
+                              "success": bool(res["success"][i]), "capped": not bool(res["success"][i])} for i in range(len(names))],
             }
             if gif:
                 _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit)

@@ -3,12 +3,14 @@ ones, DARE (``dare_jax.model.planner``) and ARiADNE (``dare_jax.rl.planner``).
 
 ``weights`` for ``dare`` is an exported ``.npz`` or a training RUN folder (read through
 ``dare_jax.train.weights``); for ``ariadne`` a ``train-rl`` RUN folder or an ``export-rl`` file.
+Without ``weights`` each runs its shipped file (``dare_jax.core.shipped``).
 """
 
 from __future__ import annotations
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
+from dare_jax.core.shipped import shipped_weights
 from dare_jax.planners import available as _weight_free
 from dare_jax.planners import get_planner as _weight_free_planner
 from dare_jax.planners.base import Planner
@@ -23,8 +25,7 @@ def available() -> list[str]:
 
 def _dare(cfg: EnvConfig, weights=None, sampler="ddim", steps=None, votes=None, temperature=None,
           hot_after=None, **_) -> Planner:
-    if not weights:
-        raise DareError("planner 'dare' needs weights: pass --weights WEIGHTS.npz (or a RUN folder)")
+    weights = weights or shipped_weights("dare")
     from dare_jax.model.planner import load_dare
     from dare_jax.train.weights import load_weights
 
@@ -32,9 +33,7 @@ def _dare(cfg: EnvConfig, weights=None, sampler="ddim", steps=None, votes=None, 
 
 
 def _ariadne(cfg: EnvConfig, weights=None, **_) -> Planner:
-    if not weights:
-        raise DareError("planner 'ariadne' needs weights: pass --weights RUN (a dare-jax train-rl run folder) "
-                        "or an export-rl .npz")
+    weights = weights or shipped_weights("ariadne")
     from dare_jax.rl.planner import load_ariadne
 
     return load_ariadne(weights, cfg)

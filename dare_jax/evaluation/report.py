@@ -31,6 +31,11 @@ def comparisons(results: dict, versus: str | None = None) -> tuple[str | None, d
     return versus, {n: paired_comparison(_dist(results, n), ref) for n in names if n != versus}
 
 
+def n_capped(r: dict) -> int:
+    """Episodes of one planner's results that the step cap ended before exploration finished."""
+    return int(r.get("capped", sum(not e["success"] for e in r.get("episodes", []))))
+
+
 def markdown_table(results: dict, versus: str | None = None) -> str:
     p = results["planners"]
     opt = p.get("optimal", {}).get("mean_m")
@@ -46,7 +51,8 @@ def markdown_table(results: dict, versus: str | None = None) -> str:
     for name, r in p.items():
         g = f"{100 * gap(r['mean_m'], opt):+.1f}%" if opt else "n/a"
         paper = f"{r['paper_m'][0]} ± {r['paper_m'][1]}" if r.get("paper_m") else "-"
-        row = (f"| {name} | {r['mean_m']:.1f} ± {r['std_m']:.1f} | {100 * r['success_rate']:.0f}% | "
+        capped = f" ({n_capped(r)} capped)" if n_capped(r) else ""
+        row = (f"| {name} | {r['mean_m']:.1f} ± {r['std_m']:.1f}{capped} | {100 * r['success_rate']:.0f}% | "
                f"{r['mean_steps']:.1f} | {g} | {paper} |")
         if versus:
             if name == versus:
@@ -56,10 +62,16 @@ def markdown_table(results: dict, versus: str | None = None) -> str:
                 pv = "n/a" if math.isnan(c["p_value"]) else f"{c['p_value']:.3g}"
                 row += f" {100 * c['win_rate']:.0f}% | {pv} |"
         lines.append(row)
+    if any(n_capped(r) for r in p.values()):
+        lines += ["", f"Capped: episodes that reached the step cap ({cfg['max_steps']}) before exploration finished; "
+                  "their distance is where they stopped, not the distance to finish, so the means that "
+                  "include them are not comparable (rerun with a larger `--max-steps`)."]
     return "\n".join(lines) + "\n"
 
 
 def bar_chart(results: dict, path: Path) -> None:
+    """Distance per planner beside the paper's (capped episodes counted above the bars), and
+    each planner's success rate (episodes that finished exploring within the step cap)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -68,16 +80,31 @@ def bar_chart(results: dict, path: Path) -> None:
     p = results["planners"]
     names = list(p)
     x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(1.4 * len(names) + 2, 3.5))
-    ax.bar(x - 0.2, [p[n]["mean_m"] for n in names], 0.4, yerr=[p[n]["std_m"] for n in names],
-           label="dare-jax", color="#3b6fb6", capsize=3)
+    fig, (ax, ax_s) = plt.subplots(1, 2, figsize=(1.9 * len(names) + 3, 3.6),
+                                   gridspec_kw={"width_ratios": [3, 1.4]})
+    mean = np.array([p[n]["mean_m"] for n in names])
+    std = np.array([p[n]["std_m"] for n in names])
+    ax.bar(x - 0.2, mean, 0.4, yerr=std, label="dare-jax", color="#3b6fb6", capsize=3)
     paper = [p[n]["paper_m"][0] if p[n].get("paper_m") else np.nan for n in names]
     perr = [p[n]["paper_m"][1] if p[n].get("paper_m") else np.nan for n in names]
     ax.bar(x + 0.2, paper, 0.4, yerr=perr, label="paper Table I", color="#bbbbbb", capsize=3)
+    for i, n in enumerate(names):
+        if n_capped(p[n]):
+            ax.annotate(f"{n_capped(p[n])} capped", (x[i] - 0.2, mean[i] + std[i]), xytext=(0, 3),
+                        textcoords="offset points", ha="center", fontsize=7, color="#b03030")
     ax.set_xticks(x, names)
     ax.set_ylabel("travel distance to finish (m)")
-    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}", fontsize=9)
+    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}, "
+                 f"step cap {results['config']['max_steps']}", fontsize=9)
     ax.legend(fontsize=8)
+    rate = [100 * p[n]["success_rate"] for n in names]
+    ax_s.bar(x, rate, 0.6, color=["#3b6fb6" if r == 100 else "#b03030" for r in rate])
+    for i, r in enumerate(rate):
+        ax_s.annotate(f"{r:.0f}%", (x[i], r), xytext=(0, 2), textcoords="offset points", ha="center", fontsize=7)
+    ax_s.set_xticks(x, names, rotation=45, ha="right", fontsize=8)
+    ax_s.set_ylim(0, 112)
+    ax_s.set_ylabel("success (finished within the cap, %)", fontsize=8)
+    ax_s.set_title("success", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
