@@ -196,6 +196,27 @@ def test_kill_and_resume(tmp_path):
     w.close()
 
 
+def test_one_writer_per_corpus_folder(tmp_path):
+    """A second writer on a folder being written is refused with the holder named (it would
+    redo the work and remove the first one's unlisted shards); the lock goes with the first."""
+    import os
+
+    d = tmp_path / "c"
+    first = CorpusWriter(d, CFG, META, shard_episodes=3)
+    for e in episodes(range(4), steps=[5] * 4):
+        first.add(e)  # one shard written, not all of it listed yet
+    with pytest.raises(DareError, match=rf"corpus {d} is being written by pid {os.getpid()} on "):
+        CorpusWriter.resume(d, CFG, META, shard_episodes=3)
+    assert len(list(d.glob("shard-*.npz"))) == 1  # the refused writer removed nothing
+    first.close()
+    with CorpusWriter.resume(d, CFG, META, shard_episodes=3) as again:
+        assert again.done_episodes == {0, 1, 2, 3} and again.removed == []
+    # a refused new corpus leaves no folder behind; a failed open releases the lock
+    with pytest.raises(DareError, match="already exists"):
+        CorpusWriter(d, CFG, META)
+    CorpusWriter.resume(d, CFG, META).close()
+
+
 def test_episode_range():
     blocks = [episode_range(10, f"{i}/3") for i in range(3)]
     assert [list(b) for b in blocks] == [[0, 1, 2], [3, 4, 5], [6, 7, 8, 9]]

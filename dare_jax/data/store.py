@@ -10,10 +10,12 @@ missing episodes.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import io
 import json
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +52,47 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+LOCK_FILE = ".writer.lock"
+
+
+class FolderLock:
+    """An exclusive lock on a folder (``fcntl.flock`` on ``FOLDER/.writer.lock``), held by one
+    writer at a time and dropped when it closes or its process dies (no stale locks). The
+    file names the holder (pid, host, time), which a refused second writer is told; it is
+    removed on release, so a finished folder holds only its own files."""
+
+    def __init__(self, folder: Path, what: str):
+        self.path = Path(folder) / LOCK_FILE
+        self._fd: int | None = None
+        while self._fd is None:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+                os.close(fd)
+                raise DareError(f"{what} {folder} is being written by {holder}; wait for it to finish "
+                                f"or write to another folder") from None
+            try:  # the holder before us may have removed the file between our open and our lock
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                self._fd = fd
+            else:
+                os.close(fd)
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"pid {os.getpid()} on {socket.gethostname()} (since {now()})".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            self.path.unlink(missing_ok=True)  # while still held (see the check in __init__)
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+    __del__ = release
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -92,6 +135,21 @@ class CorpusWriter:
         mpath = self.out_dir / MANIFEST
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise DareError(f"corpus {self.out_dir}: exists and is not a directory")
+        # one writer per corpus folder: a second one would redo the work and remove the
+        # shards the first has written but not listed yet
+        existed = self.out_dir.is_dir()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = FolderLock(self.out_dir, "corpus")
+        try:
+            self._open(mpath, resume)
+        except BaseException:
+            self._lock.release()
+            if not existed and not any(self.out_dir.iterdir()):
+                self.out_dir.rmdir()
+            raise
+
+    def _open(self, mpath: Path, resume: bool) -> None:
+        cfg = self.cfg
         if mpath.exists():
             if not resume:
                 raise DareError(f"corpus {self.out_dir} already exists; resume it (resume=True) "
@@ -206,8 +264,11 @@ class CorpusWriter:
 
     def close(self) -> None:
         if not self._closed:
-            self.flush()
-            self._closed = True
+            try:
+                self.flush()
+            finally:
+                self._closed = True
+                self._lock.release()
 
     def __enter__(self) -> "CorpusWriter":
         return self
