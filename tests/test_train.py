@@ -52,6 +52,7 @@ def init_ema():
     return jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [0], [1e-3]).ema)
 
 
+@pytest.mark.slow  # four XLA devices in a subprocess: two compiles of the train step, ~2.5 min
 def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
     script = textwrap.dedent(f"""
         import jax, numpy as np, jax.numpy as jnp
@@ -87,7 +88,7 @@ def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
     assert res.returncode == 0 and "OK" in res.stdout, res.stdout + res.stderr
 
 
-def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path, full_run):
+def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path, full_run, capsys):
     train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=STEPS, stop_at=4, overrides=AUG,
           progress=False)
     train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=STEPS, resume=True, overrides=AUG,
@@ -97,6 +98,24 @@ def test_resume_is_exact_and_checkpoints_keep_best(tiny_corpus, tmp_path, full_r
     _, a, ia = load_run_params(full_run, which="latest", ema=False)
     _, b, ib = load_run_params(tmp_path / "cut", which="latest", ema=False)
     assert ia["step"] == ib["step"] == 8
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_allclose(x, y, atol=1e-6)
+    # a damaged newest checkpoint: named, kept aside, and the resume starts from the newest
+    # intact one (step 4), reaching what the uninterrupted run did
+    ck = tmp_path / "cut" / "checkpoints"
+    assert {"4", "8"} <= {p.name for p in ck.iterdir()}
+    item = next(p for p in (ck / "8").iterdir() if p.is_dir() and p.name != "metrics")
+    shutil.rmtree(item)  # a missing item folder
+    kept = {str(p.relative_to(ck / "8")) for p in (ck / "8").rglob("*")}
+    res = train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=STEPS, resume=True, overrides=AUG,
+                progress=False)
+    assert res[0]["step"] == 8
+    err = capsys.readouterr().err
+    assert f"checkpoint {ck}/8 is damaged" in err and "resuming from step 4, the newest intact checkpoint" in err
+    moved = tmp_path / "cut" / "checkpoints-damaged" / "8"
+    assert {str(p.relative_to(moved)) for p in moved.rglob("*")} == kept  # never deleted
+    _, b, ib = load_run_params(tmp_path / "cut", which="latest", ema=False)
+    assert ib["step"] == 8
     for x, y in zip(_leaves(a), _leaves(b)):
         np.testing.assert_allclose(x, y, atol=1e-6)
     steps = sorted(int(p.name) for p in (full_run / "checkpoints").iterdir() if p.name.isdigit())
@@ -134,7 +153,7 @@ def test_interrupt_saves_the_current_step_and_resumes_exactly(tiny_corpus, tmp_p
             os.kill(os.getpid(), signal.SIGINT)  # an impatient second Ctrl-C while it is written
         return real_save(mgr, state, metrics)
 
-    original = loop.Prefetcher
+    original, handler = loop.Prefetcher, signal.getsignal(signal.SIGINT)
     monkeypatch.setattr(loop, "Prefetcher", Interrupted)
     monkeypatch.setattr(loop.ckpt, "save", save_under_fire)
     with pytest.raises(KeyboardInterrupt):
@@ -143,7 +162,7 @@ def test_interrupt_saves_the_current_step_and_resumes_exactly(tiny_corpus, tmp_p
     from dare_jax.runs.checkpoints import manager
 
     assert manager(tmp_path / "cut", 2).latest_step() == 6
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGINT) is handler  # handlers restored
     monkeypatch.setattr(loop, "Prefetcher", original)
     monkeypatch.setattr(loop.ckpt, "save", real_save)
     res = train("test", [tiny_corpus], [RunSpec(tmp_path / "cut", 0, 1e-3)], steps=STEPS, resume=True,
@@ -276,6 +295,7 @@ def test_export_folds_coord_scale_into_the_embedding(tmp_path):
 ROLL_STEPS = 12
 
 
+@pytest.mark.slow  # five compiles of a DARE rollout, ~2.5 min
 def test_temperature_zero_makes_the_plan_independent_of_the_noise_key(init_ema):
     """x_T = temperature * N(0, I): at 0 every sample starts from zeros, so neither the key
     nor the votes change the hop; at 1 (as trained) the keys do."""
@@ -344,6 +364,7 @@ def test_majority_vote_takes_the_most_common_hop_earliest_on_ties():
     assert int(majority(jnp.array([2, 4, 6, 6]), 25)) == 2
 
 
+@pytest.mark.slow  # a vmapped group of four runs: its own compile, ~2 min
 def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path, full_run):
     from dare_jax.train.sweep import run_sweep
 

@@ -215,10 +215,10 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
         raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
     free, start = free[skip_maps:], start[skip_maps:]
     pool_free, pool_start = jnp.asarray(free), jnp.asarray(start, jnp.int32)
-    mgr = manager(out)
+    mgr, st = manager(out), None
     if resume and mgr.latest_step() is not None:
-        st = ckpt.restore(mgr, abstract_state(rc, cfg))
-    else:
+        mgr, st, _ = ckpt.restore_newest_intact(functools.partial(manager, out), abstract_state(rc, cfg))
+    if st is None:
         st = init_state(rc, cfg, seed, pool_free, pool_start)
     first = int(st.step)
     end = steps if stop_at is None else min(int(stop_at), steps)

@@ -7,7 +7,10 @@ the lowest validation loss.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 from pathlib import Path
+from typing import Callable
 
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as cm
@@ -41,6 +44,57 @@ def restore(mgr: ocp.CheckpointManager, abstract_state, step: int | None = None)
     except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged checkpoint
         raise DareError(f"checkpoint {mgr.directory}/{step} cannot be restored "
                         f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+
+
+DAMAGED_DIR = "checkpoints-damaged"  # beside checkpoints/: where a damaged step is kept
+
+
+def _why(e: Exception) -> str:
+    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]}"
+
+
+def restore_newest_intact(make_manager: Callable[[], ocp.CheckpointManager], abstract_state, warn=None):
+    """Resume from the newest checkpoint that restores: ``(manager, state, step)``, or
+    ``(manager, None, None)`` when there is none.
+
+    A newer checkpoint that cannot be restored (truncated files, a missing item folder) is
+    named on stderr (``warn``) and moved, untouched, to ``RUN/checkpoints-damaged/<step>``:
+    it is never deleted, and it no longer blocks the steps the resumed run saves again. When
+    no checkpoint restores, a DareError names every damaged step and each is put back."""
+    warn = warn or (lambda msg: print(f"dare-jax: {msg}", file=sys.stderr, flush=True))
+    damaged = []  # (step, why, where it was moved)
+    while True:
+        # a fresh manager each try: orbax reads a run's item layout from the steps it lists,
+        # so a damaged step left in place would also fail the intact ones
+        mgr = make_manager()
+        steps = mgr.all_steps()
+        if not steps:
+            break
+        step = max(steps)
+        try:
+            state = mgr.restore(step, args=ocp.args.StandardRestore(abstract_state))
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged checkpoint
+            root = Path(str(mgr.directory))
+            dest, n = root.parent / DAMAGED_DIR / str(step), 1
+            while dest.exists():  # an earlier damaged copy of the same step stays too
+                dest, n = root.parent / DAMAGED_DIR / f"{step}.{n}", n + 1
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            (root / str(step)).rename(dest)
+            damaged.append((step, _why(e), root, dest))
+            continue
+        for s, why, root, dest in damaged:
+            warn(f"checkpoint {root}/{s} is damaged ({why}); kept as {dest}")
+        if damaged:
+            warn(f"resuming from step {step}, the newest intact checkpoint")
+        return mgr, state, step
+    if not damaged:
+        return mgr, None, None
+    for s, _, root, dest in damaged:  # nothing to resume from: leave the run as it was
+        dest.rename(root / str(s))
+    with contextlib.suppress(OSError):
+        (damaged[0][2].parent / DAMAGED_DIR).rmdir()
+    raise DareError(f"no checkpoint in {damaged[0][2]} can be restored: "
+                    + "; ".join(f"step {s} cannot be restored ({why})" for s, why, _, _ in damaged))
 
 
 def best_step(mgr: ocp.CheckpointManager) -> int | None:

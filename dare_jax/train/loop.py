@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -378,14 +379,16 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     if init:
         states = init_from(states, init, mc, cfg)
     start, capacity = 0, 0
-    if resume:
-        latest = [m.latest_step() for m in mgrs]
-        if any(s is not None for s in latest):
-            if len(set(latest)) != 1:
-                raise DareError(f"runs of this group stopped at different steps {latest}; resume them one by one")
-            abstract = abstract_state_for(mc, tc, cfg)
-            restored = [ckpt.restore(m, abstract) for m in mgrs]
-            states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *restored)
+    if resume and any(m.latest_step() is not None for m in mgrs):
+        abstract = abstract_state_for(mc, tc, cfg)
+        got = [ckpt.restore_newest_intact(functools.partial(ckpt.manager, r.out, tc.keep_best), abstract)
+               for r in runs]
+        mgrs = [g[0] for g in got]
+        latest = [g[2] for g in got]
+        if len(set(latest)) != 1:
+            raise DareError(f"runs of this group stopped at different steps {latest}; resume them one by one")
+        if latest[0] is not None:
+            states = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[g[1] for g in got])
             start = int(latest[0])
             saved = mgrs[0].metrics(start) or {}
             capacity = int(saved.get("pack_capacity", 0))
