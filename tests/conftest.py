@@ -9,11 +9,11 @@ import pytest
 
 from dare_jax.runs.runtime import enable_compilation_cache
 
-# No persistent compilation cache in the suite (also for the CLI commands and subprocesses the
-# tests start; they inherit the variable). The single-process suite segfaulted inside XLA
-# (jax 0.10.2, CPU), first at cache writes and reads, then also with the cache off: the fix is
-# one process per file (tests/run_suite.py); the cache stays off because a clean clone starts
-# with it empty anyway. DARE_JAX_TEST_CACHE=DIR turns it back on.
+# The persistent compilation cache: DARE_JAX_TEST_CACHE=DIR, which tests/run_suite.py sets to a
+# folder of its run (empty at the start), so the per-file processes read back what the files
+# before them compiled; a plain `pytest` runs without it. The CLI commands and subprocesses the
+# tests start inherit the variable. (The single-process suite once segfaulted inside XLA,
+# jax 0.10.2 on CPU, with and without the cache: hence one process per file.)
 if os.environ.get("DARE_JAX_TEST_CACHE"):
     os.environ["DARE_JAX_CACHE"] = os.environ["DARE_JAX_TEST_CACHE"]
     enable_compilation_cache(Path(os.environ["DARE_JAX_TEST_CACHE"]))

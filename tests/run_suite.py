@@ -7,6 +7,11 @@ own). A process per file keeps XLA's state small, and two at a time use both cor
 (compiles are mostly single-threaded). Arguments after the script go to every pytest call
 (e.g. ``-m slow``); the exit status is non-zero when any file fails.
 
+The processes of one run share a scratch folder, made empty for the run and removed after
+it: JAX's persistent compilation cache (a function compiled by one file, e.g. a planner's
+rollout on the test world, is read back by the next) and the generated test maps
+(``tests/helpers.py``). ``DARE_JAX_TEST_CACHE=off`` runs without the compilation cache.
+
     python -m tests.run_suite [PYTEST ARGS ...]
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -24,15 +30,17 @@ NO_TESTS = 5  # pytest: no tests collected (e.g. every test of the file deselect
 # About how long each file takes on its own (seconds, 2 CPU cores, no compilation cache; this
 # script prints the times of a run): the order of the queue, longest first. Files not listed
 # are short and go last.
-COST_S = {"test_train.py": 250, "test_rl_train.py": 200, "test_rl.py": 200, "test_cli.py": 80,
-          "test_onboard.py": 80, "test_graph_parity.py": 60, "test_env_parity.py": 50, "test_corpus.py": 40,
-          "test_expert.py": 40, "test_growing_graph.py": 40, "test_properties.py": 60, "test_generator.py": 30, "test_model.py": 30}
+COST_S = {"test_train.py": 450, "test_rl.py": 400, "test_expert.py": 250, "test_planners.py": 250,
+          "test_model.py": 200, "test_onboard.py": 200, "test_cli.py": 200, "test_rl_train.py": 150,
+          "test_graph_parity.py": 130, "test_generator.py": 120, "test_observation.py": 100,
+          "test_stats_harness.py": 80, "test_bench.py": 80, "test_properties.py": 70, "test_env_parity.py": 50,
+          "test_tour.py": 50, "test_growing_graph.py": 40, "test_packaging.py": 40, "test_corpus.py": 30}
 
 
-def _run(path: Path, args: list[str]) -> tuple[Path, int, str, float]:
+def _run(path: Path, args: list[str], env: dict) -> tuple[Path, int, str, float]:
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(path.relative_to(ROOT)),
-                        *args], cwd=ROOT, capture_output=True, text=True)
+                        *args], cwd=ROOT, capture_output=True, text=True, env=env)
     return path, r.returncode, r.stdout + r.stderr, time.perf_counter() - t0
 
 
@@ -41,8 +49,13 @@ def main(argv: list[str]) -> int:
     files = sorted((ROOT / "tests").glob("test_*.py"), key=lambda p: (-COST_S.get(p.name, 0), p.name))
     jobs = int(os.environ.get("DARE_JAX_TEST_JOBS", "2"))
     t0, failed = time.perf_counter(), []
-    with ThreadPoolExecutor(jobs) as pool:
-        for path, rc, out, dt in pool.map(lambda p: _run(p, argv), files):
+    with tempfile.TemporaryDirectory(prefix="dare-jax-tests-") as shared, ThreadPoolExecutor(jobs) as pool:
+        env = dict(os.environ, DARE_JAX_TEST_SHARED=shared)
+        if os.environ.get("DARE_JAX_TEST_CACHE", "").lower() not in ("off", "0", "none", "false"):
+            env["DARE_JAX_TEST_CACHE"] = os.environ.get("DARE_JAX_TEST_CACHE") or str(Path(shared) / "xla")
+        else:
+            env.pop("DARE_JAX_TEST_CACHE", None)
+        for path, rc, out, dt in pool.map(lambda p: _run(p, argv, env), files):
             ok = rc in (0, NO_TESTS)
             last = out.strip().splitlines()[-1] if out.strip() else ""
             print(f"{'ok  ' if ok else 'FAIL'} {path.name:32s} {dt:6.1f} s  {last}", flush=True)

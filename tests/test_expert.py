@@ -73,6 +73,7 @@ def test_demos_generate_resume_and_read(tmp_path):
             assert nbr[ep["robot"][t], ep["action"][t]] == ep["robot"][t + 1]
 
 
+@pytest.mark.slow  # two worker processes, each compiling the expert, three times: ~1.5 min
 def test_demos_workers_merge(tmp_path, capsys):
     from dare_jax.cli import main
 
@@ -99,6 +100,7 @@ def test_demos_skip_maps(tmp_path):
     assert [e["map"] for e in m["episodes"] + m["failed"]] == ["gen0_2"] and r["episodes_run"] == 1
 
 
+@pytest.mark.slow  # DARE and the ground truth in one rollout, twice: ~2 min
 def test_demos_takeover_keeps_only_the_expert_steps(tmp_path):
     """``demos --takeover``: DARE (here untrained) drives 1..3 steps, the ground truth
     finishes; stored episodes start at the takeover, indices offset by --first-episode."""

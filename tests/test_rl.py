@@ -300,6 +300,7 @@ RC_COPY3_HOT = dataclasses.replace(RC, target_every=3, target_entropy_scale=2.0)
 RC_FIXED_COLD = dataclasses.replace(RC, target_every=10_000, target_entropy_scale=0.0)
 
 
+@pytest.mark.slow  # many SAC update compiles, ~1.5 min
 def test_target_copy_exactly_every_target_every_updates(transitions):
     sac, batch = transitions
     upd = make_update(RC_COPY3_HOT, CFG)

@@ -44,6 +44,7 @@ def cli_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # three RL training sessions and the CLI: ~2.5 min
 def test_train_rl_resume_is_exact_and_cli_works(tmp_path, monkeypatch, cli_run):
     from dare_jax import cli
     from dare_jax.rl.loop import abstract_state, manager, train_rl

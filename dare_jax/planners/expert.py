@@ -30,6 +30,8 @@ Each step (the authors' ``update_ground_truth_graph`` and ``plan_coverage_paths`
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -218,6 +220,8 @@ def hop_tie_break(via: jax.Array, robot: jax.Array, target: jax.Array, off: jax.
     return jnp.argmax(score)
 
 
+# cached: an equal call returns the same Planner, so jit reuses its compiled rollout
+@functools.lru_cache(maxsize=None)
 def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_iters: int = 128,
                 restarts: int = 1, max_cells: int = 4096) -> Planner:
     if max_cells % 32:

@@ -13,6 +13,8 @@ local; without the fallback it would wander once all gain is out of its reach).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -30,6 +32,8 @@ class NBVPState:
     branch: jax.Array  # int32[M] rest of the last best branch (after the executed hop), -1 pad
 
 
+# cached: an equal call returns the same Planner, so jit reuses its compiled rollout
+@functools.lru_cache(maxsize=None)
 def make_nbvp(cfg: EnvConfig, lam: float = 0.1, tree_size: int = 48, tries: int | None = None,
               per_edge: bool = False) -> Planner:
     nbr_t = jnp.asarray(lattice.neighbour_table(cfg)[0])

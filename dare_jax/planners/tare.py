@@ -12,6 +12,8 @@ along the graph path to its first viewpoint, then replans.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -25,6 +27,8 @@ from dare_jax.planners.setcover import greedy_cover
 from dare_jax.planners.tour import solve_open_tour
 
 
+# cached: an equal call returns the same Planner, so jit reuses its compiled rollout
+@functools.lru_cache(maxsize=None)
 def make_tare(cfg: EnvConfig, tries: int = 10, n_candidates: int = 32, max_viewpoints: int = 24,
               tour_iters: int = 64) -> Planner:
     u = n_candidates
