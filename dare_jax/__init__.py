@@ -24,6 +24,7 @@ _API = {
     "EnvConfig": "dare_jax.core.config",
     "DareError": "dare_jax.core.errors",
     "ModelConfig": "dare_jax.core.model_config",
+    "shipped_weights": "dare_jax.core.shipped",
     "generate_maps": "dare_jax.maps.generator",
     "load_map": "dare_jax.maps.io",
     "load_maps": "dare_jax.maps.io",

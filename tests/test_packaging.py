@@ -15,8 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_shipped_files_are_found_with_their_cards():
+    import dare_jax as dj
+
     for planner in SHIPPED:
         assert shipped_weights(planner).is_file() and shipped_card(planner).is_file()
+    assert dj.shipped_weights("dare") == shipped_weights("dare")  # the public API names it
     from dare_jax.core.errors import DareError
 
     with pytest.raises(DareError, match="no shipped weights"):
@@ -48,3 +51,29 @@ def test_the_wheel_carries_the_shipped_weights_and_finds_them_from_anywhere(tmp_
     assert int(size_dare) == shipped_weights("dare").stat().st_size
     assert int(size_ariadne) == shipped_weights("ariadne").stat().st_size
     assert where.startswith(str(tmp_path / "site"))
+
+
+def test_every_imported_package_is_declared():
+    """Each third-party module dare_jax imports (at the top or inside a function) belongs to a
+    distribution that pyproject.toml declares as a dependency."""
+    import ast
+    import importlib.metadata as md
+    import re
+    import tomllib
+
+    declared = {re.split(r"[<>=!~\[ ;]", d, maxsplit=1)[0].lower().replace("_", "-")
+                for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]}
+    dists = md.packages_distributions()
+    missing = {}
+    for f in (ROOT / "dare_jax").rglob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else []
+            for name in names:
+                top = name.split(".")[0]
+                if top == "dare_jax" or top in sys.stdlib_module_names:
+                    continue
+                owners = {d.lower().replace("_", "-") for d in dists.get(top, [top])}
+                if not owners & declared:
+                    missing.setdefault(top, set()).add(str(f.relative_to(ROOT)))
+    assert not missing, missing

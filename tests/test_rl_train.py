@@ -179,3 +179,20 @@ def test_sweep_of_train_rl_runs_resumes_and_equals_runs_alone(tmp_path, cli_run)
 
     with pytest.raises(DareError, match="needs 'steps'"):
         run_rl_sweep(load_sweep(bad), tmp_path / "bad", progress=False)
+
+
+def test_a_failed_start_leaves_no_run_and_json_has_no_nan(tmp_path, capsys):
+    """A train-rl whose set-up fails (here: no such maps) writes no config.json, so the same
+    folder takes the corrected command without --resume; what the commands print as JSON
+    holds null where a value is not a number."""
+    import json
+
+    from dare_jax import cli
+    from dare_jax.core.jsonsafe import finite_or_none
+
+    out = tmp_path / "rl"
+    assert cli.main(["train-rl", "--out", str(out), "--config", "test", "--steps", "2",
+                     "--maps", str(tmp_path / "no_such_maps")]) == 1
+    assert "no_such_maps" in capsys.readouterr().err and not (out / "config.json").exists()
+    line = json.dumps(finite_or_none({"success_rate": float("nan"), "last": {"m": [float("inf"), 2.0]}, "step": 3}))
+    assert json.loads(line) == {"success_rate": None, "last": {"m": [None, 2.0]}, "step": 3} and "NaN" not in line

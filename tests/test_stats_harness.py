@@ -76,3 +76,32 @@ def test_evaluate_writes_outputs(tmp_path):
     assert (tmp_path / "distances.png").stat().st_size > 1000
     assert (tmp_path / "gifs" / "nearest" / "gen0_0.gif").stat().st_size > 1000
     assert data["config"]["max_steps"] == 6 and res["config"]["n_maps"] == 3
+
+
+def test_gif_frames_say_what_they_show(tmp_path):
+    """Each frame: a title (planner, map, step, metres so far, which add up to the episode's
+    distance) above the map, a legend under it."""
+    from PIL import Image
+
+    from dare_jax.evaluation.harness import run_planner, start_nodes
+    from dare_jax.evaluation.registry import get_planner
+    from dare_jax.evaluation.viz import LEGEND, episode_frames, frame_title, legend, path_distances, write_gif
+    from dare_jax.maps.sources import resolve_maps
+
+    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    names, free, start = resolve_maps("generated:3:0", cfg)
+    res, traces = run_planner(get_planner("nearest", cfg), free, start, cfg, seed=0, batch=3, record=True)
+    nodes = np.concatenate([[start_nodes(start[:1], cfg)[0]], traces[0][0][:, 0]])
+    dist = path_distances(nodes, cfg)
+    assert dist[0] == 0 and dist[-1] == pytest.approx(res["distance_m"][0], abs=1e-3)
+    frames = episode_frames(free[0], start[0], nodes, traces[0][1][:, 0], cfg, planner="nearest", map_name=names[0])
+    assert len(frames) == len(nodes) and all(f.shape == frames[0].shape for f in frames)
+    key = legend(2 * cfg.map_w)
+    assert frames[0].shape[0] > 2 * cfg.map_h + key.shape[0] and frames[0].shape[1] == 2 * cfg.map_w
+    np.testing.assert_array_equal(frames[-1][-key.shape[0]:], key)  # the legend under every frame
+    for _, colour in LEGEND:  # every colour of the legend has its swatch
+        assert (key.reshape(-1, 3) == colour).all(-1).any(), colour
+    assert not np.array_equal(frames[0][:12], frames[-1][:12])  # the title changes with the step
+    assert frame_title("nearest", names[0], 3, 6, 12.25) == f"nearest | {names[0]} | step 3/6 | 12.2 m"
+    write_gif(tmp_path / "e.gif", frames)
+    assert Image.open(tmp_path / "e.gif").n_frames == len(frames)

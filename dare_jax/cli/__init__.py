@@ -16,6 +16,8 @@ lives in the packages; the command functions only parse, call and print. Layout:
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
 
 import tyro
@@ -25,7 +27,7 @@ from dare_jax.cli.flags import checked
 from dare_jax.core.errors import DareError
 from dare_jax.runs.runtime import configure_cpu_devices
 
-__all__ = ["main"]
+__all__ = ["entry", "main"]
 
 HELP_FLAGS = ("-h", "--help")
 
@@ -90,3 +92,28 @@ def main(argv: list[str] | None = None) -> int:
         print("dare-jax: interrupted", file=sys.stderr)
         return 130
     return 0
+
+
+def entry() -> None:
+    """The ``dare-jax`` executable: :func:`main` with SIGTERM read as Ctrl-C from the first
+    instruction on (a scheduler's stop during the imports or the first compile exits 130 with
+    "interrupted", like one during training, which saves its step first).
+
+    An interrupted command leaves through ``os._exit(130)`` once its output is flushed: the
+    run's state is on disk by then, and the interpreter's teardown of XLA, with a compile or
+    a prefetch thread still going, is what crashed such exits (134, 139) on a busy machine."""
+
+    def as_interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, as_interrupt)
+    try:
+        code = main()
+    except KeyboardInterrupt:  # outside main's own handling (an interrupt while it prints)
+        code = 130
+        print("dare-jax: interrupted", file=sys.stderr)
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(code)

@@ -14,6 +14,7 @@ from typing import Annotated
 import tyro
 
 from dare_jax.core.config import STEP_CAP
+from dare_jax.core.jsonsafe import finite_or_none
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -25,7 +26,7 @@ def env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
     from dare_jax.evaluation.bench import bench_env as run
 
     res = run(batch_sizes=batch, steps=steps, maps=maps, seed=seed)
-    print(json.dumps(res, indent=None if json_out else 2))
+    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 
 def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps: str = "generated:64:0",
@@ -36,7 +37,7 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
 
     res = run(planners=tuple(p for p in planners.split(",") if p), batch=batch, maps=maps,
               max_steps=max_steps, seed=seed)
-    print(json.dumps(res, indent=None if json_out else 2))
+    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 
 def expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int = STEP_CAP, seed: int = 0,
@@ -67,16 +68,13 @@ def rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, m
 
 def one_thread() -> None:
     """One BLAS / OpenMP thread: the OMP/OpenBLAS/MKL variables set to 1 (read when NumPy loads its
-    BLAS), and threadpoolctl's limit where NumPy has loaded already and threadpoolctl is installed."""
+    BLAS), and threadpoolctl's limit where NumPy has loaded already."""
     for var in THREAD_VARIABLES:
         os.environ[var] = "1"
     if "numpy" in sys.modules:
-        try:
-            from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits
 
-            threadpool_limits(1)
-        except ImportError:
-            pass
+        threadpool_limits(1)
 
 
 def onboard(weights: str | None = None, config: str = "paper",
@@ -90,7 +88,7 @@ def onboard(weights: str | None = None, config: str = "paper",
 
     res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed)
     res["threads"] = {v: os.environ.get(v) for v in THREAD_VARIABLES}
-    print(json.dumps(res, indent=None if json_out else 2))
+    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 
 def train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None, seed: int = 0,

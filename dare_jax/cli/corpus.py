@@ -10,6 +10,7 @@ import tyro
 
 from dare_jax.core.config import STEP_CAP
 from dare_jax.core.errors import DareError
+from dare_jax.core.jsonsafe import finite_or_none
 
 
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
@@ -79,7 +80,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
                    random_start=random_start, shard_episodes=shard_episodes, limit_maps=limit,
                    skip_maps=skip_maps, first_episode=first_episode, takeover=takeover, takeover_max=takeover_max,
                    load_weights=load_weights)
-    print(json.dumps(res))
+    print(json.dumps(finite_or_none(res)))
 
 
 def info(corpus: tyro.conf.Positional[list[Path]],

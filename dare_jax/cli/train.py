@@ -12,6 +12,7 @@ import tyro
 
 from dare_jax.cli.flags import Preset, RLPreset
 from dare_jax.core.errors import DareError
+from dare_jax.core.jsonsafe import finite_or_none
 
 
 def parse_overrides(items) -> dict:
@@ -76,7 +77,7 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
         overrides["rollout_every"] = rollout_every
     res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
               stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps, init=init)
-    print(json.dumps(res[0]))
+    print(json.dumps(finite_or_none(res[0])))
 
 
 def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
@@ -171,7 +172,7 @@ def train_rl(out: Path, config: RLPreset = "cpu", steps: int = 1000, seed: int =
 
     res = run(config, out, steps, seed=seed, maps=maps, skip_maps=skip_maps, resume=resume, stop_at=stop_at,
               overrides=parse_overrides(set), progress=True)
-    print(json.dumps(res))
+    print(json.dumps(finite_or_none(res)))
 
 
 def export_rl(run: tyro.conf.Positional[Path], out: Path = Path("ariadne.npz"), card: bool = True,

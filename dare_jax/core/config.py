@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-
 # The step cap of evaluation, demonstrations and the benches (the default of every command
 # that runs episodes): Nearest, the longest of the classical planners, needs about 150 steps
 # on the authors' maps, so a lower cap would turn its episodes into capped ones.

@@ -96,6 +96,9 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
             idx = todo[a:a + batch]
             pad = np.concatenate([idx, np.full(batch - len(idx), idx[-1])]) if len(idx) < batch else idx
             keys, f, s, m = episode_setup(seed, pad, free, start, random_start)
+            # the bar moves once a batch is done: say what it is waiting on meanwhile
+            bar.set_postfix_str(f"running episodes {int(idx[0])}..{int(idx[-1])}"
+                                + (" (the first batch compiles)" if a == 0 else ""))
             st, tr = rollout(pl, keys, f, s, cfg, cfg.max_steps, record_graph=True)
             g = jax.tree_util.tree_map(np.asarray, tr.graph)
             dist, nsteps, done = np.asarray(st.distance), np.asarray(st.steps), np.asarray(st.done)

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dare_jax.core.config import EnvConfig, STEP_CAP
+from dare_jax.core.config import STEP_CAP, EnvConfig
 from dare_jax.env import env as E
 from dare_jax.graph.observation import observe
 from dare_jax.maps.sources import resolve_maps

@@ -10,12 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from dare_jax.core.cells import UNKNOWN
-from dare_jax.core.config import EnvConfig, STEP_CAP
+from dare_jax.core.config import STEP_CAP, EnvConfig
 from dare_jax.evaluation.harness import episode_keys, evaluate
 from dare_jax.evaluation.registry import get_planner
 from dare_jax.evaluation.viz import grid, render_belief, write_png
 from dare_jax.maps.sources import resolve_maps
 from dare_jax.planners.rollout import reset_batch, rollout
+
 
 def run_demo(out: Path, n_maps: int = 8, seed: int = 0, planners=("nearest", "utility"),
              max_steps: int = STEP_CAP, weights: str | Path | None = None) -> dict:

@@ -48,6 +48,9 @@ def run_planner(planner, free, start, cfg: EnvConfig, seed: int, batch: int, rec
         b = min(n, a + batch)
         # pad the last chunk to the batch size so one compiled rollout serves all chunks
         idx = np.minimum(np.arange(a, a + batch), b - 1) if n > batch else np.arange(a, b)
+        if progress is not None:  # the bar moves once a batch is done: say what it waits on
+            progress.set_postfix_str(f"{planner.name}: maps {a + 1}..{b} of {n}"
+                                     + (" (the first batch compiles)" if a == 0 else ""))
         st, tr = rollout(planner, keys[idx], jnp.asarray(free[idx]), jnp.asarray(start[idx]), cfg,
                          cfg.max_steps, record)
         m = b - a
@@ -82,7 +85,6 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
     total = len(names) * len(planners)
     with tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True) as bar:
         for pname, planner in planner_objs.items():
-            bar.set_postfix_str(pname)
             t0 = time.perf_counter()
             res, traces = run_planner(planner, free, start, cfg, seed, min(batch, len(names)), gif, bar)
             wall = time.perf_counter() - t0
@@ -107,12 +109,12 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
                               "success": bool(res["success"][i]), "capped": not bool(res["success"][i])} for i in range(len(names))],
             }
             if gif:
-                _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit)
+                _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit, pname)
             report.finish(results, out, versus=versus)  # after every planner: partial results survive
     return results
 
 
-def _write_gifs(folder: Path, names, free, start, traces, cfg, gif_limit):
+def _write_gifs(folder: Path, names, free, start, traces, cfg, gif_limit, planner: str):
     from dare_jax.evaluation.viz import episode_frames, write_gif
 
     nodes = np.concatenate([t[0] for t in traces], axis=1)
@@ -126,5 +128,5 @@ def _write_gifs(folder: Path, names, free, start, traces, cfg, gif_limit):
         seq = seq[:t_end]
         # frame t shows the robot at seq[t] and the plan it chose there (trace row t)
         plan = np.concatenate([plans[: t_end - 1, i], np.full((1, plans.shape[2]), -1)], axis=0)
-        frames = episode_frames(free[i], start[i], seq, plan, cfg)
+        frames = episode_frames(free[i], start[i], seq, plan, cfg, planner=planner, map_name=names[i])
         write_gif(folder / f"{Path(names[i]).stem}.gif", frames)

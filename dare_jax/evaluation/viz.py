@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw, ImageFont
 
 from dare_jax.belief.sensor import sense
 from dare_jax.core.cells import FREE, OCCUPIED, UNKNOWN
@@ -33,6 +33,11 @@ C_UTIL = (240, 160, 0)
 C_TRAJ = (20, 60, 200)
 C_PLAN = (0, 170, 60)
 C_ROBOT = (200, 0, 160)
+C_TEXT = (20, 20, 20)
+# what each colour of a frame means, in the order of the legend under it
+LEGEND = (("free, seen", C_FREE), ("wall, seen", C_OCC), ("unknown", C_UNKNOWN), ("free, not yet seen", C_GT_FREE),
+          ("graph edge", C_EDGE), ("node", C_NODE), ("node with utility", C_UTIL), ("frontier", C_FRONTIER),
+          ("path so far", C_TRAJ), ("plan", C_PLAN), ("robot", C_ROBOT))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -104,18 +109,87 @@ def render_frame(free_gt, belief, graph, traj_cells, plan_cells=None, scale: int
     return img
 
 
-def episode_frames(free_gt, start, nodes, plans, cfg: EnvConfig, scale: int = 2, stride: int = 1):
-    """Frames of one episode: ``nodes`` int[T+1] (start node first), ``plans`` int[T+1, P] (-1 pad)."""
+def path_distances(nodes, cfg: EnvConfig) -> np.ndarray:
+    """Metres travelled at each entry of a node sequence (0 at the first): the sum of the
+    lattice edge lengths of its hops, the episode metric of the environment."""
+    nodes = np.asarray(nodes)
+    nbr = lattice.neighbour_table(cfg)[0]
+    length = lattice.edge_lengths(cfg)
+    hops = [0.0]
+    for a, b in zip(nodes[:-1], nodes[1:]):
+        k = np.nonzero(nbr[a] == b)[0]
+        hops.append(float(length[k[0]]) if len(k) and a != b else 0.0)
+    return np.cumsum(hops)
+
+
+@functools.lru_cache(maxsize=None)
+def _font():
+    return ImageFont.load_default()
+
+
+def _text_height() -> int:
+    box = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), "Ag", font=_font())
+    return box[3] - box[1] + 4
+
+
+def legend(width: int) -> np.ndarray:
+    """A strip of colour swatches with what they mean (``LEGEND``), wrapped to ``width``."""
+    h = _text_height()
+    im = Image.new("RGB", (width, 1), (255, 255, 255))
+    rows, x, row = [[]], 4, 0
+    draw = ImageDraw.Draw(im)
+    for label, _ in LEGEND:
+        w = 14 + int(draw.textlength(label, font=_font())) + 10
+        if x + w > width and rows[-1]:
+            rows.append([])
+            x = 4
+        rows[-1].append((x, label))
+        x += w
+    im = Image.new("RGB", (width, h * len(rows) + 4), (255, 255, 255))
+    draw = ImageDraw.Draw(im)
+    colours = dict(LEGEND)
+    for row, items in enumerate(rows):
+        y = 2 + row * h
+        for x, label in items:
+            draw.rectangle([x, y + 2, x + 9, y + 11], fill=colours[label], outline=C_TEXT)
+            draw.text((x + 14, y), label, fill=C_TEXT, font=_font())
+    return np.asarray(im)
+
+
+def labelled(frame: np.ndarray, title: str, key: np.ndarray | None = None) -> np.ndarray:
+    """``frame`` with a line of text above it and, optionally, a legend strip under it."""
+    h = _text_height()
+    top = Image.new("RGB", (frame.shape[1], h + 4), (255, 255, 255))
+    ImageDraw.Draw(top).text((4, 2), title, fill=C_TEXT, font=_font())
+    parts = [np.asarray(top), frame] + ([key] if key is not None else [])
+    return np.concatenate(parts, axis=0)
+
+
+def frame_title(planner: str | None, map_name: str | None, step: int, last: int, metres: float) -> str:
+    """The line above a frame: planner, map, step of the episode, metres travelled so far."""
+    return " | ".join([x for x in (planner, map_name) if x] + [f"step {step}/{last}", f"{metres:.1f} m"])
+
+
+def episode_frames(free_gt, start, nodes, plans, cfg: EnvConfig, scale: int = 2, stride: int = 1,
+                   planner: str | None = None, map_name: str | None = None):
+    """Frames of one episode: ``nodes`` int[T+1] (start node first), ``plans`` int[T+1, P] (-1 pad).
+
+    Each frame carries a title (planner, map, step, metres so far) and the legend."""
     nodes = np.asarray(nodes)
     beliefs, graphs = replay(jnp.asarray(free_gt), jnp.asarray(start), jnp.asarray(nodes), cfg)
     beliefs = np.asarray(beliefs)
     cells = np.asarray(lattice.node_cells(jnp.asarray(start), cfg)[0])
+    dist = path_distances(nodes, cfg)
+    key = None
     frames = []
-    for t in list(range(0, len(nodes), stride)) + ([len(nodes) - 1] if (len(nodes) - 1) % stride else []):
+    last = len(nodes) - 1
+    for t in list(range(0, len(nodes), stride)) + ([last] if last % stride else []):
         g = jax.tree_util.tree_map(lambda x: np.asarray(x[t]), graphs)
         plan = plans[t] if plans is not None else None
         plan_cells = cells[plan[plan >= 0]] if plan is not None else None
-        frames.append(render_frame(free_gt, beliefs[t], g, cells[nodes[: t + 1]], plan_cells, scale, cfg))
+        img = render_frame(free_gt, beliefs[t], g, cells[nodes[: t + 1]], plan_cells, scale, cfg)
+        key = legend(img.shape[1]) if key is None else key
+        frames.append(labelled(img, frame_title(planner, map_name, t, last, dist[t]), key))
     return frames
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import struct
+from tqdm.auto import tqdm
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
@@ -139,6 +140,14 @@ def manager(run: Path) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(Path(run).absolute() / "checkpoints", options=opts)
 
 
+def _postfix(vals: dict) -> str:
+    """The progress bar's summary of a log record: env steps/s, success, distance, losses."""
+    keys = (("env_steps_per_s", "sps", ".0f"), ("success_rate", "ok", ".2f"), ("episode_distance_m", "m", ".0f"),
+            ("q_loss", "q", ".3g"), ("policy_loss", "pi", ".3g"))
+    return " ".join(f"{short}={vals[k]:{fmt}}" for k, short, fmt in keys
+                    if isinstance(vals.get(k), float) and math.isfinite(vals[k]))
+
+
 def load_policy(run: Path, cfg: EnvConfig | None = None):
     """(RLConfig, env config of the run, policy params, info) of the latest checkpoint of a RUN folder."""
     from dare_jax.model.export import check_graph
@@ -203,12 +212,10 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
             if _identity(key, have.get(key)) != _identity(key, want[key]):
                 raise DareError(f"{out} holds a run with another {key} ({have.get(key)} vs {want[key]}); "
                                 f"choose another RUN folder")
-        if not resume:
+        if not resume and manager(out).latest_step() is not None:  # no checkpoint: nothing to keep
             raise DareError(f"{out} already holds this run; pass --resume to continue it")
     elif resume and any(out.iterdir()):
         raise DareError(f"{out} is not a train-rl run folder (no {CONFIG_FILE}); cannot --resume")
-    else:
-        f.write_text(json.dumps(want, indent=2))
 
     names, free, start = resolve_maps(maps, cfg)
     if skip_maps >= len(names):
@@ -220,6 +227,8 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
         mgr, st, _ = ckpt.restore_newest_intact(functools.partial(manager, out), abstract_state(rc, cfg))
     if st is None:
         st = init_state(rc, cfg, seed, pool_free, pool_start)
+    if not f.is_file():  # written once the set-up worked: a failed start leaves no run behind
+        f.write_text(json.dumps(want, indent=2))
     first = int(st.step)
     end = steps if stop_at is None else min(int(stop_at), steps)
     it = make_iteration(rc, cfg)
@@ -230,6 +239,8 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
     last: dict = {}
     prev = _stat_totals(st.stats)
     restore_sigterm = sigterm_as_interrupt()
+    bar = tqdm(total=end, initial=first, desc=f"train-rl {out.name}", unit="it", dynamic_ncols=True,
+               disable=not progress)
     try:
         for i in range(first, end):
             st, m = it(st, pool_free, pool_start)
@@ -254,9 +265,8 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
                 log.write("train", done, vals)
                 last = vals
                 acc, t_log, steps_log = [], time.perf_counter(), env_steps
-                if progress:
-                    print(json.dumps({"step": done, **{k: (round(v, 4) if isinstance(v, float) else v)
-                                                       for k, v in vals.items()}}), flush=True)
+                bar.set_postfix_str(_postfix(vals), refresh=False)
+            bar.update(1)
             if done % rc.ckpt_every == 0 or done == end:
                 ckpt.save(mgr, st, {})
     except KeyboardInterrupt:
@@ -269,6 +279,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
         raise
     finally:
         restore_sigterm()
+        bar.close()
         log.close()
     return {"run": str(out), "step": int(st.step), "env_steps": int(st.env_steps), "updates": int(st.sac.updates),
             "wall_s": round(time.perf_counter() - t0, 1), "last": last}

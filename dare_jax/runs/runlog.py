@@ -7,12 +7,13 @@ Shared by ``dare-jax train`` and ``dare-jax train-rl``. Non-finite numbers are w
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+
+from dare_jax.core.jsonsafe import finite_or_none
 
 
 class RunLog:
@@ -28,10 +29,7 @@ class RunLog:
 
     def write(self, kind: str, step: int, values: dict) -> None:
         def num(v):
-            if isinstance(v, (float, np.floating, np.ndarray, jax.Array, int)):
-                v = float(v)
-                return v if math.isfinite(v) else None  # JSON has no NaN
-            return v
+            return finite_or_none(float(v) if isinstance(v, (int, np.ndarray, jax.Array)) else v)
 
         rec = {"kind": kind, "step": int(step), "time": round(time.time(), 3), **{k: num(v) for k, v in values.items()}}
         self._f.write(json.dumps(rec) + "\n")
