@@ -6,6 +6,7 @@ from dare_jax.evaluation.bench import bench_env, bench_planners
 from tests.helpers import TINY
 
 
+@pytest.mark.slow  # two compiles of the env step, ~45 s
 def test_bench_env_reports_every_batch_size():
     res = bench_env(batch_sizes=(1, 2), steps=2, maps="generated:2:0", cfg=TINY, warmup=2)
     assert [r["batch"] for r in res["results"]] == [1, 2]

@@ -95,7 +95,7 @@ def test_demos_skip_maps(tmp_path):
 
     with pytest.raises(DareError, match="leaves none"):
         generate("generated:2:0", 2, 0, tmp_path / "x", TINY, skip_maps=2)
-    r = generate("generated:3:0", 1, 0, tmp_path / "y", TINY, skip_maps=2, batch=1)
+    r = generate("generated:3:0", 1, 0, tmp_path / "y", TINY, skip_maps=2, batch=2)  # the batch of the test above
     m = json.loads((tmp_path / "y" / "manifest.json").read_text())
     assert [e["map"] for e in m["episodes"] + m["failed"]] == ["gen0_2"] and r["episodes_run"] == 1
 

@@ -45,20 +45,22 @@ def test_planner_explores_tiny_maps(name):
 
 @pytest.mark.parametrize("name", ["nearest", "nbvp"])
 def test_batched_equals_single(name):
-    free, start = tiny_maps(3)
+    # the batch is the one of test_planner_explores_tiny_maps (its compiled rollout is reused)
+    free, start = tiny_maps(4)
     planner = get_planner(name, TINY)
-    keys = episode_keys(3, 3)
-    batch, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, 40)
-    for i in range(3):
-        one, _ = rollout(planner, keys[i:i + 1], jnp.asarray(free[i:i + 1]), jnp.asarray(start[i:i + 1]), TINY, 40)
+    keys = episode_keys(0, 4)
+    batch, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+    for i in range(4):
+        one, _ = rollout(planner, keys[i:i + 1], jnp.asarray(free[i:i + 1]), jnp.asarray(start[i:i + 1]), TINY,
+                         TINY.max_steps, True)
         assert float(one.distance[0]) == pytest.approx(float(batch.distance[i]), abs=1e-4)
         assert int(one.steps[0]) == int(batch.steps[i])
 
 
 def test_nearest_goes_to_nearest_utility_node():
     free, start = tiny_maps(1)
-    st = E.reset(jax.random.PRNGKey(0), jnp.asarray(free[0]), jnp.asarray(start[0]), TINY)
-    hop, _, plan = get_planner("nearest", TINY).act((), st)
+    st = jax.jit(E.reset, static_argnums=3)(jax.random.PRNGKey(0), jnp.asarray(free[0]), jnp.asarray(start[0]), TINY)
+    hop, _, plan = jax.jit(get_planner("nearest", TINY).act)((), st)
     g = jax.tree_util.tree_map(np.asarray, st.graph)
     target = plan[plan >= 0][-1]
     d = np.where((g.utility > 0) & (g.dist < 1e8), g.dist, np.inf)

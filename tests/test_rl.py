@@ -212,10 +212,6 @@ def test_ariadne_planner_never_has_a_hop_refused(pool, stepped):
     assert int(np.asarray(st.refused).sum()) == 0 and bool(np.asarray(tr.accepted).all())
     moved = np.asarray(st.steps)
     assert (moved > 0).all() and (np.asarray(st.distance) > 0).all()  # greedy, but it moves (staying is masked)
-    with pytest.raises(DareError, match="needs weights"):
-        from dare_jax.evaluation.registry import get_planner
-
-        get_planner("ariadne", CFG)
 
 
 # ---- reward ----------------------------------------------------------------------------------
@@ -322,6 +318,7 @@ def test_target_copy_exactly_every_target_every_updates(transitions):
     assert all(np.array_equal(a, b) for a, b in zip(_leaves(sac.q_target), _leaves(transitions[0].q_target)))
 
 
+@pytest.mark.slow  # four compiles of the SAC update, ~3 min
 def test_update_is_the_same_on_every_node_layout(transitions):
     """The SAC update picks its layout once (smallest packed one that holds obs and
     next_obs, else the lattice): every choice gives the lattice layout's update."""

@@ -94,7 +94,8 @@ def test_gif_frames_say_what_they_show(tmp_path):
     nodes = np.concatenate([[start_nodes(start[:1], cfg)[0]], traces[0][0][:, 0]])
     dist = path_distances(nodes, cfg)
     assert dist[0] == 0 and dist[-1] == pytest.approx(res["distance_m"][0], abs=1e-3)
-    frames = episode_frames(free[0], start[0], nodes, traces[0][1][:, 0], cfg, planner="nearest", map_name=names[0])
+    plans = np.concatenate([traces[0][1][:, 0], np.full((1, traces[0][1].shape[2]), -1)])  # none at the end
+    frames = episode_frames(free[0], start[0], nodes, plans, cfg, planner="nearest", map_name=names[0])
     assert len(frames) == len(nodes) and all(f.shape == frames[0].shape for f in frames)
     key = legend(2 * cfg.map_w)
     assert frames[0].shape[0] > 2 * cfg.map_h + key.shape[0] and frames[0].shape[1] == 2 * cfg.map_w

@@ -329,6 +329,7 @@ def test_temperature_zero_makes_the_plan_independent_of_the_noise_key(init_ema):
         make_dare(mc, TINY, temperature=0.5, hot_after=-1)
 
 
+@pytest.mark.slow  # a DARE rollout compile, ~45 s; test_onboard runs the JAX DARE planner too
 def test_dare_planner_explores_in_batched_rollouts(init_ema):
     import jax.numpy as jnp
 
