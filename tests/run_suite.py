@@ -18,6 +18,7 @@ rollout on the test world, is read back by the next) and the generated test maps
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -39,8 +40,8 @@ COST_S = {"test_train.py": 450, "test_rl.py": 400, "test_expert.py": 250, "test_
 
 def _run(path: Path, args: list[str], env: dict) -> tuple[Path, int, str, float]:
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(path.relative_to(ROOT)),
-                        *args], cwd=ROOT, capture_output=True, text=True, env=env)
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=3",
+                        str(path.relative_to(ROOT)), *args], cwd=ROOT, capture_output=True, text=True, env=env)
     return path, r.returncode, r.stdout + r.stderr, time.perf_counter() - t0
 
 
@@ -59,6 +60,9 @@ def main(argv: list[str]) -> int:
             ok = rc in (0, NO_TESTS)
             last = out.strip().splitlines()[-1] if out.strip() else ""
             print(f"{'ok  ' if ok else 'FAIL'} {path.name:32s} {dt:6.1f} s  {last}", flush=True)
+            for line in out.splitlines():  # the file's slowest tests (pytest --durations=3)
+                if re.match(r"^\d+\.\d+s (call|setup|teardown) ", line) and float(line.split("s ")[0]) >= 5:
+                    print(f"       {line}", flush=True)
             if not ok:
                 failed.append(path.name)
                 print(out[-20000:], flush=True)

@@ -345,7 +345,6 @@ def test_learned_planners_default_to_the_shipped_weights():
 def test_sigterm_at_any_time_exits_130_saying_so(tiny_corpus, tmp_path):
     """A scheduler's stop (SIGTERM) during the imports, the set-up or the first compile of a
     long command exits 130 with "interrupted", as one during training does."""
-    import os
     import signal
     import subprocess
     import sys

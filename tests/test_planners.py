@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from dare_jax.env import env as E
-from dare_jax.planners.rollout import rollout
 from dare_jax.evaluation.harness import episode_keys
 from dare_jax.graph import lattice
 from dare_jax.planners import available, get_planner
+from dare_jax.planners.rollout import rollout
 from tests.helpers import TINY, tiny_maps
 
 PLANNERS = ["nearest", "utility", "nbvp", "tare"]
@@ -91,3 +91,15 @@ def test_takeover_switches_planner_at_the_drawn_step():
     assert diverged, "utility never chose differently from nearest after the switch"
     with pytest.raises(Exception, match="takeover step cap"):
         make_takeover(nearest, utility, 0)
+
+
+def test_nbvp_discounts_gain_with_the_reference_lambda():
+    """NBVP's default gain discount is the reference implementation's 0.25 / m, the setting a
+    measured sweep chose (docs/experiments/nbvp-settings.md); others stay available."""
+    import inspect
+
+    from dare_jax.planners.nbvp import make_nbvp
+
+    assert inspect.signature(make_nbvp).parameters["lam"].default == 0.25
+    assert "lambda=0.25/m" in get_planner("nbvp", TINY).description
+    assert "lambda=0.1/m" in get_planner("nbvp", TINY, lam=0.1).description

@@ -10,7 +10,12 @@ from scipy import stats
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.evaluation.harness import evaluate
-from dare_jax.evaluation.stats import gap, paired_comparison, path_anatomy, seed_averaged_comparison
+from dare_jax.evaluation.stats import (
+    gap,
+    paired_comparison,
+    path_anatomy,
+    seed_averaged_comparison,
+)
 
 
 def test_paired_comparison_against_hand_computation():
@@ -85,7 +90,14 @@ def test_gif_frames_say_what_they_show(tmp_path):
 
     from dare_jax.evaluation.harness import run_planner, start_nodes
     from dare_jax.evaluation.registry import get_planner
-    from dare_jax.evaluation.viz import LEGEND, episode_frames, frame_title, legend, path_distances, write_gif
+    from dare_jax.evaluation.viz import (
+        LEGEND,
+        episode_frames,
+        frame_title,
+        legend,
+        path_distances,
+        write_gif,
+    )
     from dare_jax.maps.sources import resolve_maps
 
     cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)

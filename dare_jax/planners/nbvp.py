@@ -1,10 +1,12 @@
 """NBVP (Bircher et al. 2016), 2-D graph version.
 
-Each step grows a random tree over graph edges from the robot's node: pick a tree node
-uniformly, extend it along a random edge to a node not yet in the tree; ``tree_size``
-nodes at most, ``2 * tree_size`` tries (the iteration cap). The gain of a branch (the
-path from the root to a tree node) is the sum of its nodes' utilities, each discounted
-by ``exp(-lambda * cost to reach it)``, lambda = 0.1 per metre (as for Utility). The
+Each step grows a random tree over graph edges from the robot's node, RRT-style: sample a
+known node, extend the tree node nearest to it (Euclidean) by the edge that gets closest
+to the sample, to a node not yet in the tree; ``tree_size`` nodes at most, ``2 *
+tree_size`` tries (the iteration cap). The gain of a branch (the path from the root to a
+tree node) is the sum of its nodes' utilities, each discounted by ``exp(-lambda * cost to
+reach it)``, lambda = 0.25 per metre (the reference implementation's value in its code;
+chosen on the tuning maps, docs/experiments/nbvp-settings.md). The
 first edge of the best branch is executed and the rest of the branch seeds the next
 tree (inserted first, as far as its edges still exist). When no branch has gain the
 robot falls back to the shortest path to the nearest node with utility (the tree is
@@ -34,7 +36,7 @@ class NBVPState:
 
 # cached: an equal call returns the same Planner, so jit reuses its compiled rollout
 @functools.lru_cache(maxsize=None)
-def make_nbvp(cfg: EnvConfig, lam: float = 0.1, tree_size: int = 48, tries: int | None = None,
+def make_nbvp(cfg: EnvConfig, lam: float = 0.25, tree_size: int = 48, tries: int | None = None,
               per_edge: bool = False) -> Planner:
     nbr_t = jnp.asarray(lattice.neighbour_table(cfg)[0])
     length_t = jnp.asarray(lattice.edge_lengths(cfg))
