@@ -49,8 +49,6 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
         takeover_max: DARE drives a random 1..N steps before the ground truth takes over.
         sensor_footprint: 1 the documented lidar, 3 the authors' earlier 3 x 3 patch.
     """
-    if episodes <= 0:
-        raise DareError(f"--episodes must be positive, got {episodes}")
     if workers > 1:
         if shard is not None:
             raise DareError("--workers and --shard cannot be combined: run one --shard per machine, "

@@ -110,11 +110,8 @@ def demo(out: Path = Path("outputs/demo"), n_maps: int = 8, seed: int = 0, plann
         planners: comma-separated planner names (default: dare,nearest,optimal).
         weights: DARE weights (an exported .npz or a RUN folder; default: the shipped file).
     """
-    from dare_jax.core.shipped import shipped_weights
     from dare_jax.evaluation.demo import run_demo
 
-    if weights is None:
-        weights = str(shipped_weights("dare"))
     if planners is None:
         planners = "dare,nearest,optimal"
     run_demo(out, n_maps=n_maps, seed=seed, planners=[p for p in planners.split(",") if p], weights=weights)

@@ -47,14 +47,6 @@ class Range:
             return f"must be <= {_num(self.hi)}, got {_num(value)}"
         return None
 
-    def describe(self) -> str:
-        """The range as help text reads it, e.g. ``1..10000``."""
-        lo = "" if self.lo is None else (f">{_num(self.lo)}" if self.open_lo else _num(self.lo))
-        hi = "" if self.hi is None else _num(self.hi)
-        if self.open_lo:
-            return lo + (f", <= {hi}" if hi else "")
-        return f"{lo}..{hi}" if hi else f">= {lo}"
-
 
 def _num(x) -> str:
     return f"{x:g}" if isinstance(x, float) else str(x)

@@ -205,6 +205,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
     want = {"kind": "ariadne", "preset": config, "rl": rc.to_dict(), "env": cfg.to_dict(), "maps": maps,
             "skip_maps": skip_maps, "seed": seed}
     f = out / CONFIG_FILE
+    mgr = manager(out)
     if f.is_file():
         have = json.loads(f.read_text())
         have.setdefault("skip_maps", 0)  # runs from before --skip-maps used every map
@@ -212,7 +213,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
             if _identity(key, have.get(key)) != _identity(key, want[key]):
                 raise DareError(f"{out} holds a run with another {key} ({have.get(key)} vs {want[key]}); "
                                 f"choose another RUN folder")
-        if not resume and manager(out).latest_step() is not None:  # no checkpoint: nothing to keep
+        if not resume and mgr.latest_step() is not None:  # no checkpoint: nothing to keep
             raise DareError(f"{out} already holds this run; pass --resume to continue it")
     elif resume and any(out.iterdir()):
         raise DareError(f"{out} is not a train-rl run folder (no {CONFIG_FILE}); cannot --resume")
@@ -222,7 +223,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
         raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
     free, start = free[skip_maps:], start[skip_maps:]
     pool_free, pool_start = jnp.asarray(free), jnp.asarray(start, jnp.int32)
-    mgr, st = manager(out), None
+    st = None
     if resume and mgr.latest_step() is not None:
         mgr, st, _ = ckpt.restore_newest_intact(functools.partial(manager, out), abstract_state(rc, cfg))
     if st is None:

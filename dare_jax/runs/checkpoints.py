@@ -35,6 +35,10 @@ def save(mgr: ocp.CheckpointManager, state, metrics: dict) -> None:
     mgr.wait_until_finished()
 
 
+def _why(e: Exception) -> str:
+    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]}"
+
+
 def restore(mgr: ocp.CheckpointManager, abstract_state, step: int | None = None):
     step = mgr.latest_step() if step is None else step
     if step is None:
@@ -42,15 +46,10 @@ def restore(mgr: ocp.CheckpointManager, abstract_state, step: int | None = None)
     try:
         return mgr.restore(step, args=ocp.args.StandardRestore(abstract_state))
     except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged checkpoint
-        raise DareError(f"checkpoint {mgr.directory}/{step} cannot be restored "
-                        f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+        raise DareError(f"checkpoint {mgr.directory}/{step} cannot be restored ({_why(e)})") from None
 
 
 DAMAGED_DIR = "checkpoints-damaged"  # beside checkpoints/: where a damaged step is kept
-
-
-def _why(e: Exception) -> str:
-    return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]}"
 
 
 def restore_newest_intact(make_manager: Callable[[], ocp.CheckpointManager], abstract_state, warn=None):
