@@ -457,3 +457,100 @@ def test_planner_temperature_scales_its_drawn_noise(weights):
             OnboardPlanner.from_file(path, temperature=bad)
     with pytest.raises(OnboardError, match="hot_after"):
         OnboardPlanner.from_file(path, hot_after=-2)
+
+
+# ---- ROS 2 bags: a simulated episode recorded, replayed through the planner --------------------
+
+def record_episode_bag(path: Path, states, res: float, origin_grid: np.ndarray, yaw: float, pose_first: bool = True):
+    """A ROS 2 bag of a simulated episode: /map (OccupancyGrid, the belief, its origin turned by
+    ``yaw`` in the map frame) and /robot_pose (PoseStamped at the robot's cell centre), 1 s apart."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    c, s = math.cos(yaw), math.sin(yaw)
+    turn = np.array([[c, -s], [s, c]])
+    q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+    o = turn @ origin_grid
+    poses = []
+    with Writer(path, version=9) as w:
+        grid_c = w.add_connection("/map", "nav_msgs/msg/OccupancyGrid", typestore=ts)
+        pose_c = w.add_connection("/robot_pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
+        for k, st in enumerate(states):
+            t = (k + 1) * 10**9
+            hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=k + 1, nanosec=0), frame_id="map")
+            grid = to_grid(np.asarray(st.belief))
+            info = T["nav_msgs/msg/MapMetaData"](
+                map_load_time=hdr.stamp, resolution=res, width=grid.shape[1], height=grid.shape[0],
+                origin=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=o[0], y=o[1], z=0.0),
+                                                   orientation=q))
+            msg = T["nav_msgs/msg/OccupancyGrid"](header=hdr, info=info, data=grid.reshape(-1))
+            xy_grid = origin_grid + (np.asarray(st.graph.cells)[int(st.node)] + 0.5) * res
+            xy = turn @ xy_grid
+            poses.append((grid, xy_grid))
+            pose = T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=xy[0], y=xy[1], z=0.0), orientation=q))
+            pose_t = t - 10**6 if pose_first else t + 10**6
+            w.write(pose_c, pose_t, ts.serialize_cdr(pose, "geometry_msgs/msg/PoseStamped"))
+            w.write(grid_c, t, ts.serialize_cdr(msg, "nav_msgs/msg/OccupancyGrid"))
+    return poses
+
+
+def read_paths(path: Path) -> list:
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path]) as r:
+        return [(t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages()]
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6])
+def test_onboard_replay_of_a_recorded_episode(weights, tmp_path, capsys, yaw):
+    """``dare-jax onboard replay``: one Path per grid, at its timestamp, equal to the planner
+    called directly on the same grids (turned into the map frame when the origin is)."""
+    from dare_jax.cli import main
+
+    path = weights[0]
+    free, start = tiny_maps(2, 0)
+    states = guidepost_rollout(free[1], start[1], TINY, steps=4)
+    res, origin = 0.4, np.array([-3.0, 2.0])
+    frames = record_episode_bag(tmp_path / "episode", states, res, origin, yaw)
+    out = tmp_path / "plans"
+    assert main(["onboard", "replay", str(tmp_path / "episode"), str(out), "--weights", str(path), "--seed", "3"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["grids"] == stats["paths"] == len(states) and stats["skipped_before_pose"] == 0
+    assert (stats["grid_topic"], stats["pose_topic"]) == ("/map", "/robot_pose")
+    got = read_paths(out)
+    direct = OnboardPlanner.from_file(path, seed=3)
+    turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    for k, ((t, msg), (grid, xy)) in enumerate(zip(got, frames)):
+        assert t == (k + 1) * 10**9 and msg.header.frame_id == "map" and msg.header.stamp.sec == k + 1
+        want = direct.plan(grid, res, origin, xy) @ turn.T
+        xy_msg = np.array([[p.pose.position.x, p.pose.position.y] for p in msg.poses])
+        # within a micrometre: the message's resolution is a float32
+        np.testing.assert_allclose(xy_msg[0], turn @ xy, atol=1e-6)
+        np.testing.assert_allclose(xy_msg[1:], want, atol=1e-6)
+    # the output exists: refused, and nothing is overwritten
+    assert main(["onboard", "replay", str(tmp_path / "episode"), str(out), "--weights", str(path)]) == 1
+    assert "exists" in capsys.readouterr().err
+
+
+def test_onboard_replay_bad_bags(weights, tmp_path, capsys):
+    from dare_jax.cli import main
+
+    path = weights[0]
+    free, start = tiny_maps(2, 0)
+    states = guidepost_rollout(free[0], start[0], TINY, steps=1)
+    record_episode_bag(tmp_path / "late", states, 0.4, np.zeros(2), 0.0, pose_first=False)
+    assert main(["onboard", "replay", str(tmp_path / "late"), str(tmp_path / "o1"), "--weights", str(path)]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["skipped_before_pose"] == 1 and stats["paths"] == len(states) - 1
+    for argv, err in (
+            ([str(tmp_path / "nope"), str(tmp_path / "o2")], "no such bag"),
+            ([str(tmp_path / "late"), str(tmp_path / "o3"), "--grid-topic", "/grid"], "no such topic; it has /map"),
+            ([str(tmp_path / "late"), str(tmp_path / "o4"), "--pose-topic", "/map"], "not geometry_msgs/msg/Pose"),
+            ([str(tmp_path / "late"), str(tmp_path / "o5"), "--weights", str(tmp_path / "w.npz")], "no such weight")):
+        assert main(["onboard", "replay", *argv, *(["--weights", str(path)] if "--weights" not in argv else [])]) == 1
+        line = capsys.readouterr().err.strip()
+        assert err in line and len(line.splitlines()) == 1, line
+        assert not Path(argv[1]).exists()

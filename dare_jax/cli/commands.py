@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from dare_jax.cli import bench, corpus, evaluate, maps, train
+from dare_jax.cli import bench, corpus, deploy, evaluate, maps, train
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,8 @@ COMMANDS: tuple[Command, ...] = (
     Command("export-rl", train.export_rl),
     Command("evaluate", evaluate.evaluate),
     Command("demo", evaluate.demo),
+    Command("export-onboard", deploy.export_onboard, jax=False),
+    Command("replay", deploy.replay, group="onboard", jax=False, prepare=bench.one_thread),
 )
 
 
