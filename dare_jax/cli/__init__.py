@@ -112,6 +112,9 @@ def entry() -> None:
     except KeyboardInterrupt:  # outside main's own handling (an interrupt while it prints)
         code = 130
         print("dare-jax: interrupted", file=sys.stderr)
+    except BrokenPipeError:  # the reader went away (``dare-jax --help | head``): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 0
     if code == 130:
         sys.stdout.flush()
         sys.stderr.flush()
