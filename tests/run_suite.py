@@ -28,14 +28,17 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 NO_TESTS = 5  # pytest: no tests collected (e.g. every test of the file deselected)
-# About how long each file takes on its own (seconds, 2 CPU cores, no compilation cache; this
+# files whose programs run longer than they compile (the map generator on 256 full-size maps):
+# these keep XLA's default optimisation level (below)
+RUN_BOUND = {"test_generator.py"}
+# About how long each file takes in a run (seconds, 2 CPU cores, the run's compilation cache; this
 # script prints the times of a run): the order of the queue, longest first. Files not listed
 # are short and go last.
-COST_S = {"test_train.py": 450, "test_rl.py": 400, "test_expert.py": 250, "test_planners.py": 250,
-          "test_model.py": 200, "test_onboard.py": 200, "test_cli.py": 200, "test_rl_train.py": 150,
-          "test_graph_parity.py": 130, "test_generator.py": 120, "test_observation.py": 100,
-          "test_stats_harness.py": 80, "test_bench.py": 80, "test_properties.py": 70, "test_env_parity.py": 50,
-          "test_tour.py": 50, "test_growing_graph.py": 40, "test_packaging.py": 40, "test_corpus.py": 30}
+COST_S = {"test_train.py": 200, "test_rl.py": 170, "test_rl_train.py": 125, "test_generator.py": 80,
+          "test_onboard.py": 110, "test_planners.py": 100, "test_graph_parity.py": 85, "test_model.py": 75,
+          "test_cli.py": 65, "test_expert.py": 60, "test_stats_harness.py": 45, "test_properties.py": 30,
+          "test_env_parity.py": 25, "test_tour.py": 25, "test_packaging.py": 25, "test_growing_graph.py": 25,
+          "test_observation.py": 20, "test_deploy.py": 15, "test_corpus.py": 15}
 
 
 def _run(path: Path, args: list[str], env: dict) -> tuple[Path, int, str, float]:
@@ -56,7 +59,12 @@ def main(argv: list[str]) -> int:
             env["DARE_JAX_TEST_CACHE"] = os.environ.get("DARE_JAX_TEST_CACHE") or str(Path(shared) / "xla")
         else:
             env.pop("DARE_JAX_TEST_CACHE", None)
-        for path, rc, out, dt in pool.map(lambda p: _run(p, argv, env), files):
+        # The suite's time is mostly XLA compiling small programs once: at LLVM optimisation level
+        # 0 they compile in about half the time and run a little slower, which the tests do not
+        # notice (DARE_JAX_TEST_XLA_FLAGS replaces the flag; empty for XLA's default level).
+        fast = os.environ.get("DARE_JAX_TEST_XLA_FLAGS", "--xla_backend_optimization_level=0")
+        fast_env = dict(env, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {fast}".strip())
+        for path, rc, out, dt in pool.map(lambda p: _run(p, argv, env if p.name in RUN_BOUND else fast_env), files):
             ok = rc in (0, NO_TESTS)
             last = out.strip().splitlines()[-1] if out.strip() else ""
             print(f"{'ok  ' if ok else 'FAIL'} {path.name:32s} {dt:6.1f} s  {last}", flush=True)

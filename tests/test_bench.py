@@ -14,6 +14,7 @@ def test_bench_env_reports_every_batch_size():
         assert r["env_steps_per_s"] > 0 and r["state_bytes_per_env"] > TINY.map_h * TINY.map_w
 
 
+@pytest.mark.slow  # a benchmark run, ~55 s
 def test_bench_planners_runs_whole_episodes():
     res = bench_planners(planners=("nearest",), batch=2, maps="generated:2:0", max_steps=6, cfg=TINY)
     (row,) = res["results"]

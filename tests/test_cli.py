@@ -177,27 +177,29 @@ def test_render_image_refuses_unencodable_start():
 
 
 def test_train_export_cli(capsys, tiny_corpus, tmp_path):
-    # one training run (one compile): --set overrides preset fields and the run folder records them
+    # one training run: --set overrides preset fields and the run folder records them. Its train
+    # config is tests/test_train.py's (AUG, 8 steps), so the suite's compilation cache holds its step
     x0 = tmp_path / "x0"
-    args = ["train", "--data", str(tiny_corpus), "--out", str(x0), "--config", "test", "--steps", "2",
-            "--batch", "4", "--rollout-every", "0", "--set", "prediction=sample", "dropout=0"]
+    args = ["train", "--data", str(tiny_corpus), "--out", str(x0), "--config", "test", "--steps", "8",
+            "--stop-at", "4", "--batch", "4", "--rollout-every", "0", "--set", "val_every=4", "ckpt_every=4",
+            "log_every=2", "val_batches=1", "augment=true"]
     rc, out, err = run(capsys, *args)
     assert rc == 0, err
     res = json.loads(out.strip().splitlines()[-1])
-    assert res["step"] == 2 and 0.0 <= res["val_hop_acc"] <= 1.0
+    assert res["step"] == 4 and 0.0 <= res["val_hop_acc"] <= 1.0
     conf = json.loads((x0 / "config.json").read_text())
-    assert conf["model"]["prediction"] == "sample" and conf["model"]["dropout"] == 0
+    assert conf["train"]["augment"] is True and conf["train"]["val_every"] == 4
     rc, out, err = run(capsys, *args)  # the same RUN again without --resume
     assert rc == 1 and "already holds this run" in err and len(err.strip().splitlines()) == 1
     rc, out, err = run(capsys, "export", str(x0), "--out", str(tmp_path / "x0.npz"))
     assert rc == 0, err
-    assert json.loads(out)["step"] == 2 and (tmp_path / "x0.npz").is_file()
+    assert json.loads(out)["step"] == 4 and (tmp_path / "x0.npz").is_file()
     rc, _, err = run(capsys, "export", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.npz"))
     assert rc == 1 and "not a training run folder" in err
     rc, _, err = run(capsys, "evaluate", "--planners", "dare", "--maps", "generated:1:0", "--weights", "ariadne=x")
     assert rc == 1 and "not in --planners" in err
     card = (tmp_path / "x0.md").read_text()  # the card's command remakes this run
-    assert "--steps 2 --batch 4 --set" in card and "prediction=sample" in card and "dropout=0" in card
+    assert "--steps 8 --batch 4 --set" in card and "augment=true" in card and "val_every=4" in card
     assert "open-loop hop accuracy" in card
     # the sampler defaults travel with the file and its card's export command
     rc, out, err = run(capsys, "export", str(x0), "--out", str(tmp_path / "x0t.npz"), "--votes", "3",

@@ -36,6 +36,7 @@ def test_floyd_warshall_matches_bellman_ford():
     assert free[0][cells[:, 1], cells[:, 0]].all()
 
 
+@pytest.mark.slow  # a quality check, ~75 s; the expert runs in the demos tests
 def test_expert_beats_nearest_on_tiny_maps():
     """With the single-cell lidar (the documented lidar, the authors' last sensor.py); with the 3 x 3
     footprint these 40 m worlds are seen almost at once and the margin is within noise."""

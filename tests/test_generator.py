@@ -84,19 +84,25 @@ def test_rooms_and_corridors(batch):
     assert (win | ~f).all()
 
 
-def test_same_seed_same_maps(batch):
-    free, start = batch
-    free2, start2 = gen.generate_maps(jax.random.PRNGKey(0), N_MAPS, CFG)
-    np.testing.assert_array_equal(free, np.asarray(free2))
-    np.testing.assert_array_equal(start, np.asarray(start2))
+N_AGAIN = 32  # the determinism checks regenerate a smaller batch (one more compile, a fraction of the run)
 
 
-def test_different_seeds_differ(batch):
+@pytest.fixture(scope="module")
+def again():
+    return [tuple(np.asarray(a) for a in gen.generate_maps(jax.random.PRNGKey(k), N_AGAIN, CFG)) for k in (0, 0, 1)]
+
+
+def test_same_seed_same_maps(again):
+    (free, start), (free2, start2), _ = again
+    np.testing.assert_array_equal(free, free2)
+    np.testing.assert_array_equal(start, start2)
+
+
+def test_different_seeds_differ(batch, again):
     free, _ = batch
     assert len({f.tobytes() for f in free}) == N_MAPS  # keys of one batch
-    free1, _ = gen.generate_maps(jax.random.PRNGKey(1), N_MAPS, CFG)
-    free1 = np.asarray(free1)
-    assert not any((free1[i] == free[i]).all() for i in range(N_MAPS))
+    (free0, _), _, (free1, _) = again
+    assert not any((free1[i] == free0[i]).all() for i in range(N_AGAIN))
 
 
 def test_vmap_equals_loop(batch):

@@ -83,12 +83,13 @@ def test_neighbour_attention_equals_dense_masked_reference(batch, attention):
     g = _pack(batch)
     params = init_params(MC, jax.random.key(0), g)
     enc = params["encoder"]
-    got = GraphEncoder(MC, attention).apply({"params": enc}, g)
-    want = _dense_encoder(enc, g, MC)
+    # under jit: one compile each instead of an eager dispatch of every op (minutes on 2 cores)
+    got = jax.jit(lambda p: GraphEncoder(MC, attention).apply({"params": p}, g))(enc)
+    want = jax.jit(lambda p: _dense_encoder(p, g, MC))(enc)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-5, rtol=1e-5)
     # and the gradients of both forms agree (the gather's custom transpose, the band's blocks)
-    loss = lambda p, a: (GraphEncoder(MC, a).apply({"params": p}, g) ** 2).sum()  # noqa: E731
-    ga, gb = jax.grad(loss)(enc, attention), jax.grad(lambda p: (_dense_encoder(p, g, MC) ** 2).sum())(enc)
+    loss = lambda p: (GraphEncoder(MC, attention).apply({"params": p}, g) ** 2).sum()  # noqa: E731
+    ga, gb = jax.jit(jax.grad(loss))(enc), jax.jit(jax.grad(lambda p: (_dense_encoder(p, g, MC) ** 2).sum()))(enc)
     for x, y in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-4, rtol=1e-3)
 

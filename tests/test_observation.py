@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,12 +15,16 @@ from dare_jax.planners import get_planner
 from tests.helpers import TINY, tiny_maps
 
 
+@functools.lru_cache(maxsize=None)
 def _state_after(n_steps=6):
+    """The state after ``n_steps`` hops of Nearest (jitted: an eager env step dispatches every op)."""
     free, start = tiny_maps(1)
-    st = E.reset(jax.random.PRNGKey(0), jnp.asarray(free[0]), jnp.asarray(start[0]), TINY)
+    reset = jax.jit(functools.partial(E.reset, cfg=TINY))
     nearest = get_planner("nearest", TINY)
+    step = jax.jit(lambda st: E.step(st, nearest.act((), st)[0], TINY)[0])
+    st = reset(jax.random.PRNGKey(0), jnp.asarray(free[0]), jnp.asarray(start[0]))
     for _ in range(n_steps):
-        st, _ = E.step(st, nearest.act((), st)[0], TINY)
+        st = step(st)
     return st
 
 

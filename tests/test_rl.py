@@ -83,9 +83,9 @@ def test_compact_features_equal_observe_and_encoder_is_dares(stepped):
     # the RL encoder is DARE's GraphEncoder: same parameters, same robot feature
     mc = RC.model_config()
     g, _, _ = net_inputs(o, CFG, False)
-    params = Encoder(mc).init(jax.random.key(1), g)["params"]
-    h, r = Encoder(mc).apply({"params": params}, g)
-    want = GraphEncoder(mc).apply({"params": params}, g)
+    params = jax.jit(Encoder(mc).init)(jax.random.key(1), g)["params"]  # jitted: eager Flax dispatches every op
+    h, r = jax.jit(Encoder(mc).apply)({"params": params}, g)
+    want = jax.jit(GraphEncoder(mc).apply)({"params": params}, g)
     np.testing.assert_allclose(np.asarray(r), np.asarray(want), atol=1e-6)
     assert h.shape[0] == g.feats.shape[0]
 
@@ -94,7 +94,8 @@ def test_policy_masks_non_edges(stepped):
     mc = RC.model_config()
     obs = jax.vmap(record)(stepped.graph)
     pol, _ = init_networks(mc, CFG, jax.random.key(3), jax.tree_util.tree_map(lambda x: x[0], obs))
-    logp, mask = policy_logp(mc, CFG, False, pol, obs)
+    logp_of = jax.jit(policy_logp, static_argnums=(0, 1, 2))  # eager Flax dispatches every op
+    logp, mask = logp_of(mc, CFG, False, pol, obs)
     p = np.exp(np.asarray(logp))
     edges = np.asarray(stepped.graph.edges)[np.arange(2), np.asarray(stepped.node)]
     assert (edges.sum(1) >= 3).all()  # the test means something: a few edges besides the self edge
@@ -105,7 +106,7 @@ def test_policy_masks_non_edges(stepped):
     assert (p[want] > 0).all()
     np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-5)
     # allow_stay puts the self edge back
-    _, mask2 = policy_logp(mc, CFG, True, pol, obs)
+    _, mask2 = logp_of(mc, CFG, True, pol, obs)
     np.testing.assert_array_equal(np.asarray(mask2), edges)
 
 
@@ -143,15 +144,16 @@ def test_stacked_batch_equals_graph_by_graph(stepped):
         g, nbr, mask = net_inputs(o, CFG, False)
         return PolicyNet(mc).apply({"params": pol}, g, nbr, mask), TwinQ(mc).apply({"params": qp}, g, nbr)
 
-    want_p, (want_q1, want_q2) = jax.vmap(one)(obs)
-    logp, _ = policy_logp(mc, CFG, False, pol, obs)
-    q1, q2 = twin_q(mc, CFG, qp, obs)
+    want_p, (want_q1, want_q2) = jax.jit(jax.vmap(one))(obs)  # jitted: eager Flax dispatches every op
+    logp, _ = jax.jit(policy_logp, static_argnums=(0, 1, 2))(mc, CFG, False, pol, obs)
+    q1, q2 = jax.jit(twin_q, static_argnums=(0, 1))(mc, CFG, qp, obs)
     ok = np.asarray(want_p) > -1e8
     np.testing.assert_allclose(np.asarray(logp)[ok], np.asarray(want_p)[ok], atol=1e-5)
     for got, want in ((q1, want_q1), (q2, want_q2)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
 
 
+@pytest.mark.slow  # ~2 min of compiles; test_stacked_batch_equals_graph_by_graph checks the batch layouts
 def test_packed_batch_equals_lattice_layout(transitions):
     """pack_rows > 0: only the valid nodes become rows (JAX pack, equal to the NumPy ``pack``
     of DARE's training), with the same policy and Q values on every allowed action; a batch
@@ -234,6 +236,8 @@ def test_reward_by_hand_equals_the_collectors(pool):
     nbr = lattice.neighbour_table(CFG)[0]
     off = lattice.neighbour_offsets(CFG)
     observed_any = False
+    rec = jax.jit(record)  # jitted: eager, each call dispatches every op
+    reward = jax.jit(lambda o, n: step_reward(o, n, RC, CFG))
     for i in range(b):
         old = jax.tree_util.tree_map(lambda x: x[i], envs0)
         k = int(actions[i])
@@ -248,12 +252,12 @@ def test_reward_by_hand_equals_the_collectors(pool):
         assert float(buf.data["reward"][i]) == pytest.approx(want, abs=1e-5)
         assert bool(buf.data["done"][i]) == bool(new.done)
         # the stored observations are the graphs before and after the hop
-        for key, x in record(old.graph).items():
+        for key, x in rec(old.graph).items():
             np.testing.assert_array_equal(np.asarray(buf.data["obs"][key][i]), np.asarray(x))
-        for key, x in record(new.graph).items():
+        for key, x in rec(new.graph).items():
             np.testing.assert_array_equal(np.asarray(buf.data["next_obs"][key][i]), np.asarray(x))
         # the completion bonus
-        done_r = step_reward(old, new.replace(done=True), RC, CFG) - step_reward(old, new.replace(done=False), RC, CFG)
+        done_r = reward(old, new.replace(done=True)) - reward(old, new.replace(done=False))
         assert float(done_r) == pytest.approx(RC.finish_bonus)
     assert observed_any  # some hop observed frontiers, so that term was checked
 
@@ -350,6 +354,7 @@ def test_update_is_the_same_on_every_node_layout(transitions):
             np.testing.assert_allclose(a, w, rtol=1e-4, atol=1e-5, err_msg=name)
 
 
+@pytest.mark.slow  # two more SAC update compiles, ~2 min; the update runs in every train-rl test
 def test_alpha_moves_toward_the_target_entropy(transitions):
     sac, batch = transitions
     la0 = float(sac.log_alpha)

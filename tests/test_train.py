@@ -83,7 +83,8 @@ def test_sharded_step_matches_single_device(tiny_corpus, tmp_path):
         assert err < 1e-5, err
         print("OK", l1, l4, err)
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=str(ROOT))
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip(),
+               PYTHONPATH=str(ROOT))
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and "OK" in res.stdout, res.stdout + res.stderr
 

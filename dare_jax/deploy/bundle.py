@@ -222,6 +222,7 @@ _EXAMPLE = '''"""Plan on the example grid: as arrays, then as ROS 2-shaped messa
     python example.py
 """
 
+import math
 from pathlib import Path
 from types import SimpleNamespace as Msg
 
