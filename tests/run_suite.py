@@ -4,7 +4,8 @@ Why not one process: with jax 0.10.2 on CPU, the full suite in one pytest proces
 segfaulted inside XLA late in the run (at a compile, at ``executable.serialize()`` and at a
 cache read, in tests/test_train.py after all the files before it; every file passes on its
 own). A process per file keeps XLA's state small, and two at a time use both cores
-(compiles are mostly single-threaded). Arguments after the script go to every pytest call
+(compiles are mostly single-threaded); the short files share processes, a few to each, since
+starting one costs seconds. Arguments after the script go to every pytest call
 (e.g. ``-m slow``); the exit status is non-zero when any file fails.
 
 The processes of one run share a scratch folder, made empty for the run and removed after
@@ -41,11 +42,31 @@ COST_S = {"test_train.py": 200, "test_rl.py": 170, "test_rl_train.py": 125, "tes
           "test_observation.py": 20, "test_deploy.py": 15, "test_corpus.py": 15}
 
 
-def _run(path: Path, args: list[str], env: dict) -> tuple[Path, int, str, float]:
+SMALL_S = 30  # files expected to take at most this long share a pytest process ...
+SMALL_GROUP_S = 100  # ... in groups of about this much work (each process start costs ~7 s)
+
+
+def _run(paths: list[Path], args: list[str], env: dict) -> tuple[list[Path], int, str, float]:
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=3",
-                        str(path.relative_to(ROOT)), *args], cwd=ROOT, capture_output=True, text=True, env=env)
-    return path, r.returncode, r.stdout + r.stderr, time.perf_counter() - t0
+                        *(str(p.relative_to(ROOT)) for p in paths), *args], cwd=ROOT, capture_output=True, text=True,
+                       env=env)
+    return paths, r.returncode, r.stdout + r.stderr, time.perf_counter() - t0
+
+
+def jobs_of(files: list[Path]) -> list[list[Path]]:
+    """The pytest processes of a run, longest first: a long file alone, short ones grouped
+    (a file not in COST_S counts as short)."""
+    big = [[f] for f in files if COST_S.get(f.name, 0) > SMALL_S or f.name in RUN_BOUND]
+    groups: list[list[Path]] = []
+    load = 0.0
+    for f in (f for f in files if [f] not in big):
+        if not groups or load + COST_S.get(f.name, 10) > SMALL_GROUP_S:
+            groups.append([])
+            load = 0.0
+        groups[-1].append(f)
+        load += COST_S.get(f.name, 10)
+    return big + groups
 
 
 def main(argv: list[str]) -> int:
@@ -64,18 +85,25 @@ def main(argv: list[str]) -> int:
         # notice (DARE_JAX_TEST_XLA_FLAGS replaces the flag; empty for XLA's default level).
         fast = os.environ.get("DARE_JAX_TEST_XLA_FLAGS", "--xla_backend_optimization_level=0")
         fast_env = dict(env, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {fast}".strip())
-        for path, rc, out, dt in pool.map(lambda p: _run(p, argv, env if p.name in RUN_BOUND else fast_env), files):
+
+        def run(paths):
+            return _run(paths, argv, env if any(p.name in RUN_BOUND for p in paths) else fast_env)
+
+        for paths, rc, out, dt in pool.map(run, jobs_of(files)):
             ok = rc in (0, NO_TESTS)
             last = out.strip().splitlines()[-1] if out.strip() else ""
-            print(f"{'ok  ' if ok else 'FAIL'} {path.name:32s} {dt:6.1f} s  {last}", flush=True)
-            for line in out.splitlines():  # the file's slowest tests (pytest --durations=3)
+            name = "+".join(p.name.removeprefix("test_").removesuffix(".py") for p in paths) \
+                if len(paths) > 1 else paths[0].name
+            print(f"{'ok  ' if ok else 'FAIL'} {name:32s} {dt:6.1f} s  {last}", flush=True)
+            for line in out.splitlines():  # the slowest tests (pytest --durations=3)
                 if re.match(r"^\d+\.\d+s (call|setup|teardown) ", line) and float(line.split("s ")[0]) >= 5:
                     print(f"       {line}", flush=True)
             if not ok:
-                failed.append(path.name)
+                failed.append(name)
                 print(out[-20000:], flush=True)
-    print(f"{len(files) - len(failed)}/{len(files)} test files passed in {time.perf_counter() - t0:.0f} s"
-          + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    print(f"{len(files)} test files in {len(jobs_of(files))} processes: "
+          + ("all passed" if not failed else f"failed: {', '.join(failed)}")
+          + f" in {time.perf_counter() - t0:.0f} s", flush=True)
     return 1 if failed else 0
 
 

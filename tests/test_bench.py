@@ -12,6 +12,9 @@ def test_bench_env_reports_every_batch_size():
     assert [r["batch"] for r in res["results"]] == [1, 2]
     for r in res["results"]:
         assert r["env_steps_per_s"] > 0 and r["state_bytes_per_env"] > TINY.map_h * TINY.map_w
+        assert r["compile_s"] > 0 and r["run_s"] > 0
+        assert r["state_bytes_total"] >= r["batch"] * r["state_bytes_per_env"]
+        assert r["step_temp_bytes"] is None or r["step_temp_bytes"] >= 0
 
 
 @pytest.mark.slow  # a benchmark run, ~55 s

@@ -345,9 +345,11 @@ def test_learned_planners_default_to_the_shipped_weights():
     assert get_planner("ariadne", cfg).description
 
 
-def test_sigterm_at_any_time_exits_130_saying_so(tiny_corpus, tmp_path):
-    """A scheduler's stop (SIGTERM) during the imports, the set-up or the first compile of a
-    long command exits 130 with "interrupted", as one during training does."""
+@pytest.mark.parametrize("delay", [0.0, pytest.param(4.0, marks=pytest.mark.slow)])
+def test_sigterm_at_any_time_exits_130_saying_so(tiny_corpus, tmp_path, delay):
+    """A scheduler's stop (SIGTERM) during the imports (delay 0) or the set-up and first compile
+    (delay 4 s) of a long command exits 130 with "interrupted", as one during training does.
+    The second is slow: a signal in a compile is handled once the compile returns (minutes)."""
     import signal
     import subprocess
     import sys
@@ -358,15 +360,14 @@ def test_sigterm_at_any_time_exits_130_saying_so(tiny_corpus, tmp_path):
         mask = int(next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt")), 16)
         return bool(mask & (1 << (signal.SIGTERM - 1)))
 
-    for delay in (0.0, 4.0):  # in the imports, then in the set-up / first compile
-        p = subprocess.Popen([sys.executable, "-m", "dare_jax", "train", "--data", str(tiny_corpus), "--out",
-                              str(tmp_path / f"run{delay}"), "--config", "test", "--steps", "100000"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        t0 = time.monotonic()
-        while not catches_sigterm(p.pid):
-            assert time.monotonic() - t0 < 60 and p.poll() is None
-            time.sleep(0.01)
-        time.sleep(delay)
-        p.send_signal(signal.SIGTERM)
-        out, err = p.communicate(timeout=300)
-        assert p.returncode == 130 and "interrupted" in err, (delay, p.returncode, err[-2000:])
+    p = subprocess.Popen([sys.executable, "-m", "dare_jax", "train", "--data", str(tiny_corpus), "--out",
+                          str(tmp_path / f"run{delay}"), "--config", "test", "--steps", "100000"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not catches_sigterm(p.pid):
+        assert time.monotonic() - t0 < 60 and p.poll() is None
+        time.sleep(0.01)
+    time.sleep(delay)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 130 and "interrupted" in err, (delay, p.returncode, err[-2000:])

@@ -514,3 +514,54 @@ def test_init_grows_a_model_by_identity_layers(tiny_corpus, tmp_path):
     wide = dataclasses.replace(big, d_model=2 * mc.d_model)
     with pytest.raises(DareError, match="model config differs.*d_model"):
         init_from(new_states(wide, tc, TINY, [1], [1e-3]), str(npz), wide, TINY)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow  # two processes compile the train step side by side, twice, and the reference: ~6 min
+def test_two_processes_train_and_resume_one_run_equal_to_one_process(tiny_corpus, tmp_path):
+    """``jax.distributed`` on two local CPU processes (gloo collectives), one device each, the
+    batch split between them: ``dare-jax train`` stopped at step 4 and resumed reaches exactly
+    the state of one process training on two devices, and the run folder holds one log."""
+    out = tmp_path / "two"
+    args = [sys.executable, "-m", "dare_jax", "train", "--data", str(tiny_corpus), "--config",
+            "test", "--steps", str(STEPS), "--batch", str(AUG["batch_size"]), "--rollout-every", "0", "--seed", "0",
+            "--lr", "1e-3", "--set", *(f"{k}={str(v).lower()}" for k, v in AUG.items()
+                                        if k not in ("batch_size", "rollout_every"))]
+
+    def launch(*extra):
+        port, procs = _free_port(), []
+        for i in range(2):
+            env = dict(os.environ, DARE_JAX_DISTRIBUTED="1", DARE_JAX_COORDINATOR=f"127.0.0.1:{port}",
+                       DARE_JAX_NUM_PROCESSES="2", DARE_JAX_PROCESS_ID=str(i), PYTHONPATH=str(ROOT))
+            procs.append(subprocess.Popen([*args, "--out", str(out), *extra], env=env, stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, text=True))
+        outs = [p.communicate(timeout=900) for p in procs]
+        for p, (o, e) in zip(procs, outs):
+            assert p.returncode == 0, e[-4000:]
+        return json.loads(outs[0][0].strip().splitlines()[-1])
+
+    assert launch("--stop-at", "4")["step"] == 4
+    res = launch("--resume")
+    assert res["step"] == STEPS and res["devices"] == 2
+    one = tmp_path / "one"  # the reference: one process, its CPU split into two devices
+    r = subprocess.run([*args, "--out", str(one)], env=dict(os.environ, DARE_JAX_CPU_DEVICES="2", PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-4000:]
+    from dare_jax.train.weights import load_run_params
+
+    _, a, ia = load_run_params(one, which="latest", ema=False)
+    _, b, ib = load_run_params(out, which="latest", ema=False)
+    assert ia["step"] == ib["step"] == STEPS
+    for x, y in zip(_leaves(a), _leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    recs = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    keys = [(r["kind"], r["step"]) for r in recs]
+    assert len(keys) == len(set(keys)) and ("val", STEPS) in keys  # written once, by process 0
+    assert (out / "loss.png").is_file() and json.loads((out / "config.json").read_text())["seed"] == 0

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
+from dare_jax.core.stop import check_stop
 from dare_jax.data.reader import episode_range
 from dare_jax.data.store import CorpusWriter
 from dare_jax.maps.sources import resolve_maps
@@ -93,6 +94,7 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
     with writer, tqdm(total=len(rng), initial=len(rng) - len(todo), desc="episodes", unit="ep",
                       dynamic_ncols=True) as bar:
         for a in range(0, len(todo), batch):
+            check_stop()  # the episodes written so far are kept; a rerun makes the rest
             idx = todo[a:a + batch]
             pad = np.concatenate([idx, np.full(batch - len(idx), idx[-1])]) if len(idx) < batch else idx
             keys, f, s, m = episode_setup(seed, pad, free, start, random_start)

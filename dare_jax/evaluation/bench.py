@@ -27,6 +27,17 @@ def state_bytes(state) -> int:
     return int(sum(x.nbytes for x in jax.tree_util.tree_leaves(state)))
 
 
+def _memory(compiled) -> dict:
+    """What XLA reports of a compiled program's memory (empty where the backend reports nothing)."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return {}
+    if m is None or getattr(m, "temp_size_in_bytes", None) is None:
+        return {}
+    return {"temp_bytes": int(m.temp_size_in_bytes)}
+
+
 def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:512:0",
               seed: int = 0, cfg: EnvConfig | None = None, warmup: int = 30) -> dict:
     """Throughput of the full env step: Nearest action, hop, lidar, frontiers, graph
@@ -69,12 +80,16 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
         out = compiled(states)
         jax.block_until_ready(out)
         dt = time.perf_counter() - t0
+        mem = _memory(compiled)
         rows.append({
             "batch": b,
             "env_steps_per_s": round(b * steps / dt, 1),
             "ms_per_batch_step": round(1000 * dt / steps, 3),
             "compile_s": round(compile_s, 2),
+            "run_s": round(dt, 3),
             "state_bytes_per_env": state_bytes(states) // b,
+            "state_bytes_total": state_bytes(states),
+            "step_temp_bytes": mem.get("temp_bytes"),  # XLA's scratch for the scanned steps (None where unknown)
             "device": jax.devices()[0].device_kind, "devices": len(jax.devices()),
         })
     return {"benchmark": "env", "device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),

@@ -19,7 +19,7 @@ from dare_jax.graph import lattice
 from dare_jax.graph.utility import observed_counts
 from dare_jax.graph.utility import utility as node_utility
 
-INF = jnp.float32(1e9)
+INF = np.float32(1e9)  # a NumPy scalar: a jnp one would start the XLA backend at import
 
 
 @struct.dataclass

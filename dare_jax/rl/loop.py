@@ -43,6 +43,7 @@ from dare_jax.rl.networks import dummy_obs
 from dare_jax.rl.sac import SACState, init_sac, sac_update
 from dare_jax.runs import checkpoints as ckpt
 from dare_jax.runs.runlog import RunLog
+from dare_jax.core.stop import check_stop
 from dare_jax.runs.runtime import interrupts_held, sigterm_as_interrupt
 
 CONFIG_FILE = "config.json"
@@ -244,6 +245,7 @@ def train_rl(config: str, out: Path, steps: int, seed: int = 0, maps: str | None
                disable=not progress)
     try:
         for i in range(first, end):
+            check_stop()
             st, m = it(st, pool_free, pool_start)
             acc.append(m)
             done = i + 1

@@ -39,7 +39,27 @@ def _why(e: Exception) -> str:
     return f"{type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]}"
 
 
+def placed(abstract_state):
+    """``abstract_state`` with where to restore each array: the first local device, or with
+    several processes every device of every process (replicated). A checkpoint then restores
+    whatever topology wrote it (one process or several, one device or many)."""
+    import jax
+    from jax.sharding import SingleDeviceSharding
+
+    from dare_jax.runs.runtime import replicated_sharding
+
+    where = replicated_sharding() if jax.process_count() > 1 else SingleDeviceSharding(jax.local_devices()[0])
+
+    def one(x):
+        if isinstance(x, jax.ShapeDtypeStruct) and getattr(x, "sharding", None) is None:
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=where)
+        return x
+
+    return jax.tree_util.tree_map(one, abstract_state)
+
+
 def restore(mgr: ocp.CheckpointManager, abstract_state, step: int | None = None):
+    abstract_state = placed(abstract_state)
     step = mgr.latest_step() if step is None else step
     if step is None:
         raise DareError(f"no checkpoint in {mgr.directory}")
@@ -71,7 +91,7 @@ def restore_newest_intact(make_manager: Callable[[], ocp.CheckpointManager], abs
             break
         step = max(steps)
         try:
-            state = mgr.restore(step, args=ocp.args.StandardRestore(abstract_state))
+            state = mgr.restore(step, args=ocp.args.StandardRestore(placed(abstract_state)))
         except Exception as e:  # noqa: BLE001 - orbax raises many kinds on a damaged checkpoint
             root = Path(str(mgr.directory))
             dest, n = root.parent / DAMAGED_DIR / str(step), 1

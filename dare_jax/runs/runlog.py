@@ -17,8 +17,15 @@ from dare_jax.core.jsonsafe import finite_or_none
 
 
 class RunLog:
+    """Process 0 of a multi-process run writes the log; the others' writes are no-ops."""
+
     def __init__(self, run: Path):
+        from dare_jax.runs.runtime import is_primary
+
         self.run = run
+        self._f = self._tb = None
+        if not is_primary():
+            return
         self._f = open(run / "metrics.jsonl", "a")
         try:
             from tensorboardX import SummaryWriter
@@ -31,6 +38,8 @@ class RunLog:
         def num(v):
             return finite_or_none(float(v) if isinstance(v, (int, np.ndarray, jax.Array)) else v)
 
+        if self._f is None:
+            return
         rec = {"kind": kind, "step": int(step), "time": round(time.time(), 3), **{k: num(v) for k, v in values.items()}}
         self._f.write(json.dumps(rec) + "\n")
         self._f.flush()
@@ -41,6 +50,7 @@ class RunLog:
                     self._tb.add_scalar(f"{kind}/{k}", float(v), int(step))
 
     def close(self) -> None:
-        self._f.close()
+        if self._f is not None:
+            self._f.close()
         if self._tb is not None:
             self._tb.close()

@@ -9,6 +9,8 @@ import sys
 import threading
 from pathlib import Path
 
+from dare_jax.core.stop import check_stop, request_stop, stop_requested  # noqa: F401 (re-exported)
+
 
 def configure_cpu_devices() -> None:
     """``DARE_JAX_CPU_DEVICES=N`` splits the host CPU into N XLA devices (one thread each), so
@@ -25,12 +27,19 @@ def configure_cpu_devices() -> None:
 def batch_sharding():
     """A NamedSharding that splits axis 0 over all local devices (None for one device)."""
     import jax
-    from jax.sharding import AxisType, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding, PartitionSpec
 
     if len(jax.devices()) == 1:
         return None
-    mesh = jax.make_mesh((len(jax.devices()),), ("batch",), axis_types=(AxisType.Auto,))
-    return NamedSharding(mesh, PartitionSpec("batch"))
+    return NamedSharding(_mesh(), PartitionSpec("batch"))
+
+
+def _mesh():
+    """The devices of every process along one ``batch`` axis."""
+    import jax
+    from jax.sharding import AxisType
+
+    return jax.make_mesh((len(jax.devices()),), ("batch",), axis_types=(AxisType.Auto,))
 
 
 CACHE_OFF = ("off", "0", "none", "false")
@@ -56,16 +65,99 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     return path
 
 
+DISTRIBUTED_VARS = ("DARE_JAX_COORDINATOR", "DARE_JAX_NUM_PROCESSES", "DARE_JAX_PROCESS_ID")
+
+
 def maybe_initialize_distributed() -> bool:
-    """Multi-host training: with ``DARE_JAX_DISTRIBUTED=1`` call ``jax.distributed.initialize()``
-    (it reads the coordinator address, process count and id from JAX's environment
-    variables or the cluster, e.g. SLURM). Returns whether it did."""
+    """Multi-process training: with ``DARE_JAX_DISTRIBUTED=1`` call ``jax.distributed.initialize()``.
+
+    ``DARE_JAX_COORDINATOR=HOST:PORT``, ``DARE_JAX_NUM_PROCESSES=N`` and ``DARE_JAX_PROCESS_ID=I``
+    say where process 0 listens, how many processes there are and which one this is (a plain
+    list of hosts); without them JAX finds them in the cluster's environment (SLURM, Open
+    MPI, ...). CPU processes exchange their collectives over TCP (gloo). Returns whether it
+    initialised."""
     if os.environ.get("DARE_JAX_DISTRIBUTED", "") not in ("1", "true", "yes"):
         return False
     import jax
 
-    jax.distributed.initialize()
+    from dare_jax.core.errors import DareError
+
+    given = {v: os.environ[v] for v in DISTRIBUTED_VARS if os.environ.get(v)}
+    kw = {}
+    if given:
+        if len(given) != len(DISTRIBUTED_VARS):
+            raise DareError(f"DARE_JAX_DISTRIBUTED: set all of {', '.join(DISTRIBUTED_VARS)} (or none, to let JAX "
+                            f"read the cluster's environment); missing {', '.join(sorted(set(DISTRIBUTED_VARS) - set(given)))}")
+        try:
+            n, i = int(given["DARE_JAX_NUM_PROCESSES"]), int(given["DARE_JAX_PROCESS_ID"])
+        except ValueError:
+            raise DareError("DARE_JAX_NUM_PROCESSES and DARE_JAX_PROCESS_ID must be integers, got "
+                            f"{given['DARE_JAX_NUM_PROCESSES']!r} and {given['DARE_JAX_PROCESS_ID']!r}") from None
+        if not (n >= 1 and 0 <= i < n):
+            raise DareError(f"DARE_JAX_PROCESS_ID must lie in 0..{n - 1} (DARE_JAX_NUM_PROCESSES={n}), got {i}")
+        kw = {"coordinator_address": given["DARE_JAX_COORDINATOR"], "num_processes": n, "process_id": i}
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kw)
     return True
+
+
+def is_primary() -> bool:
+    """Whether this is process 0, the one that writes a run's logs, plots and config (every
+    process writes its part of the checkpoints)."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def sync_processes(name: str) -> None:
+    """A barrier across the processes of a multi-process run (nothing with one process)."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def replicated_sharding():
+    """A NamedSharding holding a whole array on every device of every process."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return NamedSharding(_mesh(), PartitionSpec())
+
+
+def replicate_across_processes(tree):
+    """``tree`` (the same values in every process) as arrays replicated over all devices of all
+    processes, what a step sharded over them takes; unchanged with one process."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    if jax.process_count() == 1:
+        return tree
+    rep = replicated_sharding()
+
+    def one(x):
+        if not hasattr(x, "dtype"):
+            return x
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            impl = jax.random.key_impl(x)
+            data = jax.make_array_from_process_local_data(rep, np.asarray(jax.random.key_data(x)))
+            return jax.jit(lambda k: jax.random.wrap_key_data(k, impl=impl), out_shardings=rep)(data)
+        return jax.make_array_from_process_local_data(rep, np.asarray(x))
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def process_local(tree):
+    """Replicated arrays of a multi-process run as NumPy copies this process can use alone
+    (e.g. for a closed-loop check on one process); unchanged with one process."""
+    import jax
+    import numpy as np
+
+    if jax.process_count() == 1:
+        return tree
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def sigterm_as_interrupt():
@@ -76,6 +168,7 @@ def sigterm_as_interrupt():
         return lambda: None
 
     def handler(signum, frame):
+        request_stop()
         raise KeyboardInterrupt
 
     old = signal.signal(signal.SIGTERM, handler)

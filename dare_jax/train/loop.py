@@ -40,6 +40,7 @@ from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.model.policy import count_params, init_params
 from dare_jax.runs import checkpoints as ckpt
 from dare_jax.runs.runlog import RunLog
+from dare_jax.runs.runtime import is_primary, process_local, replicate_across_processes
 from dare_jax.train.data import Prefetcher, fixed_batches, pack_batch
 from dare_jax.train.step import (
     TrainState,
@@ -326,7 +327,10 @@ def configs(config: str, overrides: dict | None, steps: int | None) -> tuple[Mod
 def prepare_run_folder(out: Path, want: dict, resume: bool) -> None:
     """Creates ``out`` and writes ``want`` as its config, or checks that the config already
     there is ``want`` (which needs ``resume``); a non-empty folder without one cannot be resumed."""
+    from dare_jax.runs.runtime import sync_processes
+
     out.mkdir(parents=True, exist_ok=True)
+    write = False
     if (out / CONFIG_FILE).is_file():
         _check_config(out, want)
         if not resume:
@@ -334,7 +338,11 @@ def prepare_run_folder(out: Path, want: dict, resume: bool) -> None:
     elif resume and any(out.iterdir()):
         raise DareError(f"{out} is not a training run folder (no {CONFIG_FILE}); cannot --resume")
     else:
+        write = True
+    sync_processes(f"checked {out}")  # every process of a multi-process run checks before process 0 writes
+    if write and is_primary():
         (out / CONFIG_FILE).write_text(json.dumps(want, indent=2))
+    sync_processes(f"prepared {out}")
 
 
 def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: int | None, resume: bool,
@@ -378,9 +386,10 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
     if init:
         states = init_from(states, init, mc, cfg)
+    states = replicate_across_processes(states)  # the same state on every device of every process
     start, capacity = 0, 0
     if resume and any(m.latest_step() is not None for m in mgrs):
-        abstract = abstract_state_for(mc, tc, cfg)
+        abstract = abstract_state_for(mc, tc, cfg)  # restored replicated over every process (ckpt.placed)
         got = [ckpt.restore_newest_intact(functools.partial(ckpt.manager, r.out, tc.keep_best), abstract)
                for r in runs]
         mgrs = [g[0] for g in got]
@@ -465,17 +474,20 @@ def evaluate_and_checkpoint(plan: Plan, group: Group, batches: Batches, meter: M
         log_train(plan, group, meter, done, bar)
     if done % tc.ckpt_every == 0 and done != group.end:
         checkpoint(plan, group, batches, done)
-    if plan.roll_maps and tc.rollout_every and done % tc.rollout_every == 0:
-        for i, log in enumerate(group.logs):
-            log.write("rollout", done, closed_loop(plan.mc, plan.cfg, run_index(group.states, i).ema, plan.roll_maps,
-                                                   tc.rollout_episodes, group.runs[i].seed))
+    if plan.roll_maps and tc.rollout_every and done % tc.rollout_every == 0 and is_primary():
+        for i, log in enumerate(group.logs):  # process 0 alone, on its own copy of the weights
+            log.write("rollout", done, closed_loop(plan.mc, plan.cfg, process_local(run_index(group.states, i).ema),
+                                                   plan.roll_maps, tc.rollout_episodes, group.runs[i].seed))
 
 
 def step_loop(plan: Plan, group: Group, batches: Batches, bar) -> None:
     """Takes the steps ``group.start`` to ``group.end``, each followed by
     ``evaluate_and_checkpoint``. Returns nothing; the group holds the state reached."""
     step_fn, put, meter = make_train_step(plan.mc, plan.tc), batches.put, Meter()
+    from dare_jax.core.stop import check_stop
+
     for step in range(group.start, group.end):
+        check_stop()
         packs, actions = next(batches.feed)
         group.capacity = int(packs["feats"].shape[-2])
         group.states, metrics = step_fn(group.states, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions))
@@ -527,7 +539,8 @@ def finish(plan: Plan, group: Group, wall: float) -> list[dict]:
     reached, samples seen, parameter count, last validation numbers, wall time and devices."""
     out = []
     for i, r in enumerate(group.runs):
-        plot_losses(r.out)
+        if is_primary():
+            plot_losses(r.out)
         out.append({"run": str(r.out), "step": group.end, "samples_seen": group.end * plan.tc.batch_size,
                     "params": group.n_params, "val_loss": group.last_val[i], "val_hop_acc": group.last_acc[i],
                     "wall_s": round(wall, 1), "devices": plan.n_dev, "seed": r.seed, "lr": r.lr})
