@@ -103,14 +103,10 @@ def entry() -> None:
     run's state is on disk by then, and the interpreter's teardown of XLA, with a compile or
     a prefetch thread still going, is what crashed such exits (134, 139) on a busy machine."""
 
-    from dare_jax.core.stop import request_stop, stop_requested
+    from dare_jax.core.stop import interrupt, stop_requested
 
-    def as_interrupt(signum, frame):
-        request_stop()
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, as_interrupt)
-    signal.signal(signal.SIGINT, as_interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
     try:
         code = main()
         if code == 0 and stop_requested():  # the interrupt was swallowed on its way, but it came

@@ -28,3 +28,9 @@ def check_stop() -> None:
     """Raise KeyboardInterrupt if a stop was requested."""
     if _STOP.is_set():
         raise KeyboardInterrupt
+
+
+def interrupt(signum, frame) -> None:
+    """The signal handler of Ctrl-C and SIGTERM: note the stop, then raise KeyboardInterrupt."""
+    request_stop()
+    raise KeyboardInterrupt

@@ -39,10 +39,11 @@ MIN_PYTHON = (3, 10)
 _IMPORT = re.compile(r"^(\s*)from dare_jax\.(core|onboard)\.(\w+) import ", re.M)
 
 
-def _imports(path: Path) -> list[str]:
-    """The ``dare_jax`` modules a file imports (dotted names)."""
+def _imports(text: str, name: str) -> list[str]:
+    """The ``dare_jax`` modules a source imports (dotted names), parsed with the bundle's
+    oldest Python's grammar."""
     out = []
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    for node in ast.walk(ast.parse(text, name, feature_version=MIN_PYTHON)):
         if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "dare_jax":
             out.append(node.module)
         elif isinstance(node, ast.Import):
@@ -64,25 +65,17 @@ def module_closure() -> dict[str, Path]:
             continue
         path = ROOT / parts[1] / f"{parts[2]}.py"
         files[parts[2]] = path
-        todo += _imports(path)
+        todo += _imports(path.read_text(), str(path))
     return files
 
 
 def bundle_source(path: Path) -> str:
     """A module's source with its ``dare_jax.core`` / ``dare_jax.onboard`` imports made relative."""
     text = _IMPORT.sub(lambda m: f"{m.group(1)}from .{m.group(3)} import ", path.read_text())
-    left = _imports_of_text(text, path)
+    left = _imports(text, str(path))
     if left:
         raise DareError(f"{path.name}: imports {', '.join(left)} that the bundle cannot make relative")
     return text
-
-
-def _imports_of_text(text: str, path: Path) -> list[str]:
-    tree = ast.parse(text, str(path), feature_version=MIN_PYTHON)  # the bundle's oldest Python's grammar
-    return [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
-            and n.module.split(".")[0] == "dare_jax"] + \
-        [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
-         if a.name.split(".")[0] == "dare_jax"]
 
 
 # ---- the example grid -------------------------------------------------------------------------

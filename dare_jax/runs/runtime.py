@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-from dare_jax.core.stop import check_stop, request_stop, stop_requested  # noqa: F401 (re-exported)
+from dare_jax.core.stop import interrupt
 
 
 def configure_cpu_devices() -> None:
@@ -167,11 +167,7 @@ def sigterm_as_interrupt():
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
 
-    def handler(signum, frame):
-        request_stop()
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGTERM, handler)
+    old = signal.signal(signal.SIGTERM, interrupt)
     return lambda: signal.signal(signal.SIGTERM, old)
 
 
