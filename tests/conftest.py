@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import pytest
 
 from dare_jax.runs.runtime import enable_compilation_cache
@@ -17,6 +18,8 @@ from dare_jax.runs.runtime import enable_compilation_cache
 if os.environ.get("DARE_JAX_TEST_CACHE"):
     os.environ["DARE_JAX_CACHE"] = os.environ["DARE_JAX_TEST_CACHE"]
     enable_compilation_cache(Path(os.environ["DARE_JAX_TEST_CACHE"]))
+    # every compile, the many small ones of eager code too: each file repeats most of them
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 else:
     os.environ["DARE_JAX_CACHE"] = "off"
     enable_compilation_cache()

@@ -6,6 +6,7 @@ belief features [G, d], ``predict_noise`` runs the noise model.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -49,10 +50,28 @@ def decode_hops(x: jax.Array, r: int) -> jax.Array:
 
 
 def init_params(cfg: ModelConfig, key: jax.Array, g: FlatGraph) -> dict:
-    """Parameters from a sample FlatGraph whose graph count is a multiple of To."""
+    """Parameters from a sample FlatGraph whose graph count is a multiple of To: ``init``'s
+    values bit for bit (the same initialisers, op by op), without running the forward pass
+    or tracing the model again for another key (``_init_program``)."""
+    leaves, tree = jax.tree_util.tree_flatten(g)
+    run, out_tree = _init_program(cfg, tree, tuple((x.shape, np.dtype(x.dtype)) for x in leaves))
+    return jax.tree_util.tree_unflatten(out_tree, run(key))
+
+
+@functools.lru_cache(maxsize=64)
+def _init_program(cfg: ModelConfig, tree, shapes: tuple):
+    """The initialisers of ``cfg``'s parameters for a graph of these shapes as a program of
+    the key (flax's ``lazy_init`` traced once: the forward pass is traced, never computed),
+    run op by op (``jaxpr_as_fun``) as an eager ``init`` would. Returns (run, output tree)."""
+    from jax.extend.core import jaxpr_as_fun
+
+    g = jax.tree_util.tree_unflatten(tree, [jax.ShapeDtypeStruct(s, d) for s, d in shapes])
     b = g.n_graphs // cfg.obs_horizon
-    x = jnp.zeros((b, cfg.pred_horizon, cfg.action_dim), jnp.float32)
-    return DarePolicy(cfg).init({"params": key}, g, x, jnp.zeros(b, jnp.int32))["params"]
+    x = jax.ShapeDtypeStruct((b, cfg.pred_horizon, cfg.action_dim), jnp.float32)
+    k = jax.ShapeDtypeStruct((b,), jnp.int32)
+    closed, out = jax.make_jaxpr(lambda key: DarePolicy(cfg).lazy_init({"params": key}, g, x, k)["params"],
+                                 return_shape=True)(jax.random.key(0))
+    return jaxpr_as_fun(closed), jax.tree_util.tree_structure(out)
 
 
 def fresh_params(cfg: ModelConfig, env_cfg, seed: int = 0) -> dict:

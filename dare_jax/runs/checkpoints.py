@@ -40,15 +40,15 @@ def _why(e: Exception) -> str:
 
 
 def placed(abstract_state):
-    """``abstract_state`` with where to restore each array: the first local device, or with
-    several processes every device of every process (replicated). A checkpoint then restores
-    whatever topology wrote it (one process or several, one device or many)."""
+    """``abstract_state`` with where to restore each array: ``runs.runtime.state_sharding()``
+    (the one device, or every device of every process, replicated), where fresh states go
+    too. A checkpoint then restores whatever topology wrote it (one process or several, one
+    device or many)."""
     import jax
-    from jax.sharding import SingleDeviceSharding
 
-    from dare_jax.runs.runtime import replicated_sharding
+    from dare_jax.runs.runtime import state_sharding
 
-    where = replicated_sharding() if jax.process_count() > 1 else SingleDeviceSharding(jax.local_devices()[0])
+    where = state_sharding()
 
     def one(x):
         if isinstance(x, jax.ShapeDtypeStruct) and getattr(x, "sharding", None) is None:

@@ -126,15 +126,27 @@ def replicated_sharding():
     return NamedSharding(_mesh(), PartitionSpec())
 
 
-def replicate_across_processes(tree):
-    """``tree`` (the same values in every process) as arrays replicated over all devices of all
-    processes, what a step sharded over them takes; unchanged with one process."""
+def state_sharding():
+    """Where a run's state lives: the one device, or with several devices (of one process or
+    many) all of them, replicated. Fresh states and restored checkpoints both go there, so a
+    resumed run calls the compiled step a fresh one compiled (an array committed to a device
+    and one not committed compile apart)."""
+    import jax
+    from jax.sharding import SingleDeviceSharding
+
+    return replicated_sharding() if len(jax.devices()) > 1 else SingleDeviceSharding(jax.local_devices()[0])
+
+
+def place_state(tree):
+    """``tree`` (the same values in every process) committed to ``state_sharding()``: with
+    several processes, arrays replicated over all devices of all processes, what a step
+    sharded over them takes."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     if jax.process_count() == 1:
-        return tree
+        return jax.device_put(tree, state_sharding())
     rep = replicated_sharding()
 
     def one(x):

@@ -40,7 +40,7 @@ from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.model.policy import count_params, init_params
 from dare_jax.runs import checkpoints as ckpt
 from dare_jax.runs.runlog import RunLog
-from dare_jax.runs.runtime import is_primary, process_local, replicate_across_processes
+from dare_jax.runs.runtime import is_primary, place_state, process_local
 from dare_jax.train.data import Prefetcher, fixed_batches, pack_batch
 from dare_jax.train.step import (
     TrainState,
@@ -84,6 +84,7 @@ def _sample_graph(mc: ModelConfig, cfg: EnvConfig, bucket: int) -> FlatGraph:
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), FlatGraph(**packs))
 
 
+@functools.lru_cache(maxsize=None)
 def abstract_state_for(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig):
     def make():
         g = _sample_graph(mc, cfg, 32)
@@ -386,7 +387,7 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
     if init:
         states = init_from(states, init, mc, cfg)
-    states = replicate_across_processes(states)  # the same state on every device of every process
+    states = place_state(states)  # the same state on every device of every process
     start, capacity = 0, 0
     if resume and any(m.latest_step() is not None for m in mgrs):
         abstract = abstract_state_for(mc, tc, cfg)  # restored replicated over every process (ckpt.placed)
