@@ -35,15 +35,15 @@ RUN_BOUND = {"test_generator.py"}
 # About how long each file takes in a run (seconds, 2 CPU cores, the run's compilation cache; this
 # script prints the times of a run): the order of the queue, longest first. Files not listed
 # are short and go last.
-COST_S = {"test_train.py": 200, "test_rl.py": 170, "test_rl_train.py": 125, "test_generator.py": 80,
-          "test_onboard.py": 110, "test_planners.py": 100, "test_graph_parity.py": 85, "test_model.py": 75,
-          "test_cli.py": 65, "test_expert.py": 60, "test_stats_harness.py": 45, "test_properties.py": 30,
+COST_S = {"test_train.py": 165, "test_rl.py": 155, "test_rl_train.py": 110, "test_generator.py": 80,
+          "test_onboard.py": 100, "test_planners.py": 100, "test_graph_parity.py": 80, "test_model.py": 70,
+          "test_cli.py": 55, "test_expert.py": 65, "test_stats_harness.py": 45, "test_properties.py": 30,
           "test_env_parity.py": 25, "test_tour.py": 25, "test_packaging.py": 25, "test_growing_graph.py": 25,
           "test_observation.py": 20, "test_deploy.py": 15, "test_corpus.py": 15}
 
 
-SMALL_S = 30  # files expected to take at most this long share a pytest process ...
-SMALL_GROUP_S = 100  # ... in groups of about this much work (each process start costs ~7 s)
+SMALL_S = 70  # files expected to take at most this long share a pytest process ...
+SMALL_GROUP_S = 140  # ... in groups of about this much work (each process start costs 7-9 s)
 
 
 def _run(paths: list[Path], args: list[str], env: dict) -> tuple[list[Path], int, str, float]:
@@ -55,8 +55,8 @@ def _run(paths: list[Path], args: list[str], env: dict) -> tuple[list[Path], int
 
 
 def jobs_of(files: list[Path]) -> list[list[Path]]:
-    """The pytest processes of a run, longest first: a long file alone, short ones grouped
-    (a file not in COST_S counts as short)."""
+    """The pytest processes of a run, longest first (so the two workers finish together): a
+    long file alone, short ones grouped (a file not in COST_S counts as short)."""
     big = [[f] for f in files if COST_S.get(f.name, 0) > SMALL_S or f.name in RUN_BOUND]
     groups: list[list[Path]] = []
     load = 0.0
@@ -66,7 +66,7 @@ def jobs_of(files: list[Path]) -> list[list[Path]]:
             load = 0.0
         groups[-1].append(f)
         load += COST_S.get(f.name, 10)
-    return big + groups
+    return sorted(big + groups, key=lambda job: -sum(COST_S.get(f.name, 10) for f in job))  # longest first
 
 
 def main(argv: list[str]) -> int:

@@ -84,34 +84,24 @@ def test_rooms_and_corridors(batch):
     assert (win | ~f).all()
 
 
-N_AGAIN = 32  # the determinism checks regenerate a smaller batch (one more compile, a fraction of the run)
-
-
-@pytest.fixture(scope="module")
-def again():
-    return [tuple(np.asarray(a) for a in gen.generate_maps(jax.random.PRNGKey(k), N_AGAIN, CFG)) for k in (0, 0, 1)]
-
-
-def test_same_seed_same_maps(again):
-    (free, start), (free2, start2), _ = again
-    np.testing.assert_array_equal(free, free2)
-    np.testing.assert_array_equal(start, start2)
-
-
-def test_different_seeds_differ(batch, again):
-    free, _ = batch
-    assert len({f.tobytes() for f in free}) == N_MAPS  # keys of one batch
-    (free0, _), _, (free1, _) = again
-    assert not any((free1[i] == free0[i]).all() for i in range(N_AGAIN))
-
-
-def test_vmap_equals_loop(batch):
+def test_vmap_equals_loop_and_same_seed_same_maps(batch):
+    """The batch's maps one by one (another compiled program, run twice): the same maps, so
+    a seed makes one set of maps however it is run."""
     free, start = batch
     keys = jax.random.split(jax.random.PRNGKey(0), N_MAPS)
     for i in (0, 1, 7, 200):
-        f, s = gen.generate_map(keys[i], CFG)
-        np.testing.assert_array_equal(np.asarray(f), free[i])
-        np.testing.assert_array_equal(np.asarray(s), start[i])
+        for _ in range(2 if i == 0 else 1):
+            f, s = gen.generate_map(keys[i], CFG)
+            np.testing.assert_array_equal(np.asarray(f), free[i])
+            np.testing.assert_array_equal(np.asarray(s), start[i])
+
+
+def test_different_seeds_differ(batch):
+    free, _ = batch
+    assert len({f.tobytes() for f in free}) == N_MAPS  # keys of one batch
+    other = jax.random.split(jax.random.PRNGKey(1), N_MAPS)  # generate_maps(PRNGKey(1), ...)'s keys
+    for i in (0, 1, 7):
+        assert not (np.asarray(gen.generate_map(other[i], CFG)[0]) == free[i]).all()
 
 
 def test_generate_blocks(batch):

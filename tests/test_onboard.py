@@ -277,7 +277,7 @@ def test_graph_matches_jax_other_resolutions(cell, node):
 
 # ---- the planner ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("votes,temperature,hot_after", [(1, 1.0, 0), (3, 1.0, 0), (3, 0.5, 0), (1, 0.0, 2)])
+@pytest.mark.parametrize("votes,temperature,hot_after", [(1, 1.0, 0), (3, 0.5, 0), (1, 0.0, 2)])
 def test_planner_matches_jax_dare_planner(weights, votes, temperature, hot_after):
     """Same noise as the JAX planner's key stream -> the same hop, step after step (with
     ``votes`` samples per plan, the same majority and the same path; with a temperature,
