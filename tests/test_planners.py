@@ -44,17 +44,52 @@ def test_planner_explores_tiny_maps(name):
 
 
 @pytest.mark.parametrize("name", ["nearest", "nbvp"])
-def test_batched_equals_single(name):
-    # the batch is the one of test_planner_explores_tiny_maps (its compiled rollout is reused)
+def test_an_episode_is_independent_of_its_batch(name):
+    """An episode's result depends on its map, start and key alone, not on the episodes
+    beside it or on its slot: the batch reversed, and one episode in every slot, give the
+    same distances and steps. (The batch shape of test_planner_explores_tiny_maps: its
+    compiled rollout runs again.)"""
     free, start = tiny_maps(4)
     planner = get_planner(name, TINY)
     keys = episode_keys(0, 4)
     batch, _ = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
-    for i in range(4):
-        one, _ = rollout(planner, keys[i:i + 1], jnp.asarray(free[i:i + 1]), jnp.asarray(start[i:i + 1]), TINY,
+    dist, steps = np.asarray(batch.distance), np.asarray(batch.steps)
+    for order in ([3, 2, 1, 0], [2] * 4):
+        got, _ = rollout(planner, keys[np.array(order)], jnp.asarray(free[order]), jnp.asarray(start[order]), TINY,
                          TINY.max_steps, True)
-        assert float(one.distance[0]) == pytest.approx(float(batch.distance[i]), abs=1e-4)
-        assert int(one.steps[0]) == int(batch.steps[i])
+        np.testing.assert_allclose(np.asarray(got.distance), dist[order], atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(got.steps), steps[order])
+
+
+def test_stream_refills_slots_and_gives_each_episode_its_rollout():
+    """``stream``: seven episodes through three slots (a slot takes the next episode as its
+    own ends) give each episode what the batched rollout gives it; a step cap ends episodes
+    at exactly that many steps."""
+    from dare_jax.planners.rollout import stream
+
+    free, start = tiny_maps(4)
+    planner = get_planner("nearest", TINY)
+    keys = episode_keys(0, 4)
+    batch, tr = rollout(planner, keys, jnp.asarray(free), jnp.asarray(start), TINY, TINY.max_steps, True)
+    which = np.array([0, 1, 2, 3, 2, 0, 1])  # the batch's episodes, some twice
+
+    def setup(pos):
+        e = which[pos]
+        return keys[e], jnp.asarray(free[e]), jnp.asarray(start[e])
+
+    for cap in (TINY.max_steps, 10):
+        got = list(stream(planner, setup, len(which), TINY, cap, batch=3, chunk=8))
+        assert sorted(i for i, _, _ in got) == list(range(len(which)))
+        for i, final, trace in got:
+            e = which[i]
+            t = min(int(batch.steps[e]), cap)
+            assert int(final["steps"]) == t and bool(final["done"]) == (t == int(batch.steps[e]))
+            if t == int(batch.steps[e]):
+                assert float(final["distance"]) == float(batch.distance[e])
+            assert trace.node.shape[0] >= t and (cap > t or trace.node.shape[0] == cap)
+            np.testing.assert_array_equal(trace.node[:t], np.asarray(tr.node)[:t, e])
+            np.testing.assert_array_equal(trace.plan[:t], np.asarray(tr.plan)[:t, e])
+            assert set(trace.graph) >= {"valid", "action"} and trace.graph["action"].shape[0] == trace.node.shape[0]
 
 
 def test_nearest_goes_to_nearest_utility_node():

@@ -1,7 +1,9 @@
 """Batched episodes: a loop over steps, ``vmap`` over episodes, any planner.
 
-The loop is a ``lax.while_loop`` that ends when every episode is done or the step cap
-is reached (a done episode idles at no cost to its result).
+``rollout``: the loop is a ``lax.while_loop`` that ends when every episode is done or the
+step cap is reached (a done episode idles at no cost to its result, but its slot computes
+until the batch's longest episode ends). ``stream``: many episodes through a fixed number
+of slots, a slot refilled with the next episode as soon as its own ends.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from dare_jax.core.config import EnvConfig
@@ -77,44 +80,133 @@ def compile_rollout(planner: Planner, keys: jax.Array, free: jax.Array, start: j
     return lambda k, f, s: compiled(params, k, f, s)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))
-def _rollout(planner: Planner, params, keys: jax.Array, free: jax.Array, start: jax.Array,
-             cfg: EnvConfig, n_steps: int, record: bool = False, record_graph: bool = False):
-    record = record or record_graph
-    b = free.shape[0]
+def _start(planner: Planner, params, keys: jax.Array, free: jax.Array, start: jax.Array, cfg: EnvConfig):
+    """Fresh env and planner states of a batch: each key split into an env key and a planner key."""
     k_env, k_plan = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
     states = reset_batch(k_env, free, start, cfg)
     if planner.uses_params:
         pstates = jax.vmap(planner.init, in_axes=(0, 0, None))(k_plan, states, params)
     else:
         pstates = jax.vmap(planner.init)(k_plan, states)
-    step = jax.vmap(functools.partial(_one_step, planner, cfg, record_graph, params))
+    return states, pstates
 
-    if record:
-        graph0 = None
-        if record_graph:
-            graph0 = {**empty(cfg, (n_steps, b)), "action": jnp.zeros((n_steps, b), jnp.int16)}
-        trace0 = Trace(node=jnp.zeros((n_steps, b), jnp.int32),
-                       plan=jnp.full((n_steps, b, planner.plan_len), -1, jnp.int32),
-                       done=jnp.ones((n_steps, b), jnp.bool_),
-                       accepted=jnp.ones((n_steps, b), jnp.bool_), graph=graph0)
-    else:
-        trace0 = None
+
+def _empty_trace(planner: Planner, cfg: EnvConfig, n: int, b: int, record_graph: bool) -> Trace:
+    graph0 = None
+    if record_graph:
+        graph0 = {**empty(cfg, (n, b)), "action": jnp.zeros((n, b), jnp.int16)}
+    return Trace(node=jnp.zeros((n, b), jnp.int32), plan=jnp.full((n, b, planner.plan_len), -1, jnp.int32),
+                 done=jnp.ones((n, b), jnp.bool_), accepted=jnp.ones((n, b), jnp.bool_), graph=graph0)
+
+
+def _steps(planner: Planner, cfg: EnvConfig, record_graph: bool, params, states, pstates, trace, n, go):
+    """At most ``n`` batched steps while ``go(states)``; with a ``trace``, row t records step
+    t + 1. Returns (steps taken, states, planner states, trace)."""
+    step = jax.vmap(functools.partial(_one_step, planner, cfg, record_graph, params))
 
     def cond(carry):
         t, states, _, _ = carry
-        return (t < n_steps) & ~jnp.all(states.done)
+        return (t < n) & go(states)
 
     def body(carry):
         t, states, pstates, trace = carry
         states, pstates, row = step(states, pstates)
-        if record:
+        if trace is not None:
             trace = jax.tree_util.tree_map(lambda buf, x: buf.at[t].set(x), trace, row)
         return t + 1, states, pstates, trace
 
-    t, states, _, trace = jax.lax.while_loop(cond, body, (jnp.int32(0), states, pstates, trace0))
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), states, pstates, trace))
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "cfg", "n_steps", "record", "record_graph"))
+def _rollout(planner: Planner, params, keys: jax.Array, free: jax.Array, start: jax.Array,
+             cfg: EnvConfig, n_steps: int, record: bool = False, record_graph: bool = False):
+    record = record or record_graph
+    states, pstates = _start(planner, params, keys, free, start, cfg)
+    trace0 = _empty_trace(planner, cfg, n_steps, free.shape[0], record_graph) if record else None
+    t, states, _, trace = _steps(planner, cfg, record_graph, params, states, pstates, trace0, n_steps,
+                                 lambda s: ~jnp.all(s.done))
     if record:
         # rows after the loop ended: episodes stayed where they were
         last = jnp.where(jnp.arange(n_steps)[:, None] < t, trace.node, states.node[None, :])
         trace = trace.replace(node=last)
     return states, trace
+
+
+# ---- episodes streamed through batch slots ------------------------------------------------------
+
+@functools.partial(jax.jit, static_argnames=("planner", "cfg"))
+def _start_jit(planner: Planner, params, keys, free, start, cfg: EnvConfig):
+    return _start(planner, params, keys, free, start, cfg)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "cfg", "chunk", "record_graph"))
+def _advance(planner: Planner, params, states, pstates, active, n, cfg: EnvConfig, chunk: int, record_graph: bool):
+    """At most ``n`` (<= ``chunk``) steps of every slot, until no active slot is running."""
+    trace0 = _empty_trace(planner, cfg, chunk, active.shape[0], record_graph)
+    return _steps(planner, cfg, record_graph, params, states, pstates, trace0, n,
+                  lambda s: jnp.any(active & ~s.done))
+
+
+@jax.jit
+def _refill(mask, new, old):
+    def one(a, b):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(jax.random.key_data(a), jax.random.key_data(b)),
+                                            impl=jax.random.key_impl(a))
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree_util.tree_map(one, new, old)
+
+
+FINAL_FIELDS = ("start", "distance", "steps", "done", "refused", "overflow")
+
+
+def stream(planner: Planner, setup, n: int, cfg: EnvConfig, n_steps: int, batch: int, chunk: int = 16,
+           record_graph: bool = True):
+    """Episodes 0..n-1 through ``batch`` slots: a slot whose episode ends (done, or the step
+    cap ``n_steps``) takes the next episode at once, so no slot idles while episodes remain
+    (``rollout`` runs a batch until its longest episode ends). ``setup(positions)`` gives the
+    (keys, free, start) of those episodes, as ``rollout`` takes them.
+
+    An episode's result is that of ``rollout`` on its own key, map and start (a slot does not
+    see the others; tested), so which slot runs it does not matter. Yields, as episodes end
+    (in a fixed order: by step, then slot), ``(i, final, trace)``: the episode's position,
+    its final ``FINAL_FIELDS`` as NumPy scalars and its ``Trace`` rows (one per step called,
+    NumPy, leading axis the episode's steps; ``rollout``'s rows for that episode).
+    """
+    params = _params(planner)
+    if n == 0:
+        return
+    queue = iter(range(n))
+    slot = np.array([next(queue, -1) for _ in range(batch)])
+    age = np.zeros(batch, np.int64)
+    pending: list[list] = [[] for _ in range(batch)]
+    first = np.where(slot >= 0, slot, slot[0])  # slots with no episode run a copy of the first
+    states, pstates = _start_jit(planner, params, *setup(first), cfg)
+    while (slot >= 0).any():
+        active = slot >= 0
+        m = int(min(chunk, (n_steps - age[active]).min()))
+        t, states, pstates, rows = _advance(planner, params, states, pstates, jnp.asarray(active), jnp.int32(m),
+                                            cfg, chunk, record_graph)
+        t = int(t)
+        rows = jax.tree_util.tree_map(lambda x: np.asarray(x[:t]), rows)
+        age[active] += t
+        final = {k: np.asarray(getattr(states, k)) for k in FINAL_FIELDS}
+        ended = []
+        for j in np.flatnonzero(active):
+            pending[j].append(jax.tree_util.tree_map(lambda x: x[:, j], rows))
+            if final["done"][j] or age[j] >= n_steps:
+                trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *pending[j])
+                yield int(slot[j]), {k: v[j] for k, v in final.items()}, trace
+                pending[j], age[j] = [], 0
+                slot[j] = next(queue, -1)
+                if slot[j] >= 0:
+                    ended.append(j)
+        if ended:
+            idx = first.copy()
+            idx[ended] = slot[ended]
+            mask = np.zeros(batch, bool)
+            mask[ended] = True
+            new_states, new_pstates = _start_jit(planner, params, *setup(idx), cfg)
+            states, pstates = _refill(jnp.asarray(mask), (new_states, new_pstates), (states, pstates))
