@@ -2,7 +2,7 @@
 
 import pytest
 
-from dare_jax.evaluation.bench import bench_env, bench_planners
+from dare_jax.evaluation.bench import bench_env, bench_planners, bench_stream
 from tests.helpers import TINY
 
 
@@ -24,6 +24,15 @@ def test_bench_planners_runs_whole_episodes():
     assert row["planner"] == "nearest" and row["episodes_per_s"] > 0
     assert 0 < row["mean_steps"] <= 6
     assert res["graph_step_only"]["env_steps_per_s"] > 0
+
+
+@pytest.mark.slow  # a stream and a rollout compiled, ~60 s
+def test_bench_stream_times_the_same_episodes_both_ways():
+    res = bench_stream("nearest", batch=2, episodes=5, maps="generated:3:0", max_steps=8, cfg=TINY)
+    assert res["episodes"] == 5 and 0 < res["mean_steps"] <= 8  # the same step total both ways, or it raises
+    for way in ("streamed", "batched"):
+        assert res[way]["wall_s"] > 0 and res[way]["episodes_per_hour"] > 0
+    assert res["speedup"] == pytest.approx(res["batched"]["wall_s"] / res["streamed"]["wall_s"], rel=0.05)
 
 
 @pytest.mark.slow  # three compiles of a whole RL iteration: ~2 min on 2 cores

@@ -40,17 +40,32 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 
-def expert(maps: str = "generated:16:0", batch: int = 16, max_steps: int = STEP_CAP, seed: int = 0,
-           json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Ground-truth planner: episodes per hour and seconds per planning step (batched)."""
-    from dare_jax.evaluation.bench import bench_planners
+def expert(maps: str = "generated:16:0", batch: int = 16, episodes: int = 48, max_steps: int = STEP_CAP,
+           seed: int = 0, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Ground-truth planner: episodes per hour and seconds per planning step, in batches as
+    ``demos`` runs them, and beside that streamed (a slot refilled as its episode ends).
 
-    res = bench_planners(planners=("optimal",), batch=batch, maps=maps, max_steps=max_steps, seed=seed)
-    row = res["results"][0]
-    out = {"benchmark": "expert", "device": res["device"], "batch": batch, "maps": maps,
-           "episodes_per_hour": round(3600 * row["episodes_per_s"], 1),
-           "s_per_planning_step": round(1.0 / row["env_steps_per_s"], 5),
-           "mean_steps": row["mean_steps"], "success_rate": row["success_rate"], "compile_s": row["compile_s"],
+    Args:
+        maps: the maps (a folder, a file or ``generated:N:SEED``), taken in turn by the episodes.
+        batch: episodes run at once.
+        episodes: episodes timed, in batches and then streamed (the same ones).
+        max_steps: the step cap of an episode.
+        seed: the episodes' keys.
+    """
+    from dare_jax.core.errors import DareError
+    from dare_jax.evaluation.bench import bench_stream
+
+    if episodes < batch:
+        raise DareError(f"--episodes ({episodes}) must be at least --batch ({batch}): a slot must be refilled")
+    res = bench_stream("optimal", batch=batch, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)
+    steps = res["mean_steps"] * episodes
+    out = {"benchmark": "expert", "device": res["device"], "batch": batch, "episodes": episodes, "maps": maps,
+           "episodes_per_hour": res["batched"]["episodes_per_hour"],
+           "s_per_planning_step": round(res["batched"]["wall_s"] / steps, 5),
+           "wall_s": res["batched"]["wall_s"],
+           "streamed": {**res["streamed"], "s_per_planning_step": round(res["streamed"]["wall_s"] / steps, 5)},
+           "streamed_speedup": res["speedup"],
+           "mean_steps": res["mean_steps"], "success_rate": res["success_rate"], "compile_s": res["compile_s"],
            "authors_reference": {"episodes_per_hour_two_processes": 69, "s_per_planning_step": 1.25}}
     print(json.dumps(out, indent=None if json_out else 2))
 

@@ -38,7 +38,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
         out: the corpus folder (resumable: a rerun continues where it stopped).
         shard: ``i/N``: this process writes shard i of N (one per machine; merge them).
         workers: W processes on this machine, one shard each, merged into OUT.
-        batch: episodes run at once; a batch slot whose episode ends takes the next episode.
+        batch: episodes rolled out together.
         max_steps: the step cap of an episode (a capped episode is recorded as failed).
         random_start: start each episode at a random free cell (else at the map's start).
         shard_episodes: episodes per shard file.

@@ -25,7 +25,7 @@ from dare_jax.data.reader import episode_range
 from dare_jax.data.store import CorpusWriter
 from dare_jax.maps.sources import resolve_maps
 from dare_jax.planners import get_planner
-from dare_jax.planners.rollout import stream
+from dare_jax.planners.rollout import rollout
 
 
 def random_free_start(key: jax.Array, free: jax.Array) -> jax.Array:
@@ -35,14 +35,9 @@ def random_free_start(key: jax.Array, free: jax.Array) -> jax.Array:
     return jnp.stack([flat % w, flat // w]).astype(jnp.int32)
 
 
-def demo_keys(seed: int, indices: np.ndarray) -> jax.Array:
-    """The rollout key of each episode: ``fold_in(PRNGKey(seed), e)``."""
-    base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices))
-
-
 def episode_setup(seed: int, indices: np.ndarray, free: np.ndarray, start: np.ndarray, random_start: bool):
-    keys = demo_keys(seed, indices)
+    base = jax.random.PRNGKey(seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(indices))
     m = indices % free.shape[0]
     f = jnp.asarray(free[m])
     if random_start:
@@ -96,52 +91,48 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
         pl = make_takeover(load_dare(takeover, cfg, load=load_weights), pl, takeover_max)
     t0 = time.perf_counter()
     kept = failed = steps_total = 0
-    first = np.zeros(len(todo), np.int64)  # the first stored step of each episode
-    if takeover and len(todo):
-        from dare_jax.planners.takeover import switch_steps
-
-        first = np.asarray(switch_steps(demo_keys(seed, todo), takeover_max)).astype(np.int64)
-
-    def setup(pos):
-        return episode_setup(seed, todo[pos], free, start, random_start)[:3]
-
     with writer, tqdm(total=len(rng), initial=len(rng) - len(todo), desc="episodes", unit="ep",
                       dynamic_ncols=True) as bar:
-        # the bar moves as episodes end: say what it is waiting on meanwhile
-        bar.set_postfix_str(f"{batch} episodes at a time (the first steps compile)")
-        # each slot of the batch takes the next episode as soon as its own ends (planners.rollout.stream);
-        # episodes end out of order, and are written in index order: the shards are the same
-        # files whatever the batch, and however often the run was stopped and resumed
-        ended: dict[int, tuple[dict, object]] = {}
-        nxt = 0
-        for pos, final, tr in stream(pl, setup, len(todo), cfg, cfg.max_steps, batch, record_graph=True):
+        for a in range(0, len(todo), batch):
             check_stop()  # the episodes written so far are kept; a rerun makes the rest
-            e = int(todo[pos])
-            if final["overflow"]:
-                raise DareError(f"episode {e} on {names[e % len(names)]}: more frontier points than "
-                                f"max_frontiers={cfg.max_frontiers}; raise it")
-            ended[pos] = (final, tr)
-            while nxt in ended:
-                final, tr = ended.pop(nxt)
-                e = int(todo[nxt])
-                name = names[e % len(names)]
-                t = int(final["steps"])
-                t0_ = int(first[nxt])
-                nxt += 1
-                if not final["done"] or t <= t0_:
-                    writer.add_failed(e, name, t, float(final["distance"]), seed=seed,
-                                      reason="step cap" if not final["done"] else
+            idx = todo[a:a + batch]
+            pad = np.concatenate([idx, np.full(batch - len(idx), idx[-1])]) if len(idx) < batch else idx
+            keys, f, s, m = episode_setup(seed, pad, free, start, random_start)
+            # the bar moves once a batch is done: say what it is waiting on meanwhile
+            bar.set_postfix_str(f"running episodes {int(idx[0])}..{int(idx[-1])}"
+                                + (" (the first batch compiles)" if a == 0 else ""))
+            st, tr = rollout(pl, keys, f, s, cfg, cfg.max_steps, record_graph=True)
+            g = jax.tree_util.tree_map(np.asarray, tr.graph)
+            dist, nsteps, done = np.asarray(st.distance), np.asarray(st.steps), np.asarray(st.done)
+            overflow = np.asarray(st.overflow)
+            s_np = np.asarray(s)
+            if takeover:
+                from dare_jax.planners.takeover import switch_steps
+
+                first = np.asarray(switch_steps(keys, takeover_max))
+            else:
+                first = np.zeros(len(pad), np.int64)
+            for j, e in enumerate(idx):
+                name = names[m[j]]
+                t = int(nsteps[j])
+                if overflow[j]:
+                    raise DareError(f"episode {e} on {name}: more frontier points than max_frontiers="
+                                    f"{cfg.max_frontiers}; raise it")
+                t0_ = int(first[j])
+                if not done[j] or t <= t0_:
+                    writer.add_failed(int(e), name, t, float(dist[j]), seed=seed,
+                                      reason="step cap" if not done[j] else
                                       "finished before takeover" if takeover else "no steps")
                     failed += 1
-                else:
-                    writer.add({"index": e, "map": name, "seed": seed, "start": final["start"],
-                                "steps": t - t0_, "distance_m": float(final["distance"]), "success": True,
-                                **{k: v[t0_:t] for k, v in tr.graph.items()}})
-                    kept += 1
-                    steps_total += t - t0_
-            bar.update(1)
+                    continue
+                writer.add({"index": int(e), "map": name, "seed": seed, "start": s_np[j], "steps": t - t0_,
+                            "distance_m": float(dist[j]), "success": True,
+                            **{k: v[t0_:t, j] for k, v in g.items()}})
+                kept += 1
+                steps_total += t - t0_
+            bar.update(len(idx))
             el = time.perf_counter() - t0
-            bar.set_postfix(ok=kept, failed=failed, eph=f"{3600 * (nxt + len(ended)) / max(el, 1e-9):.0f}/h")
+            bar.set_postfix(ok=kept, failed=failed, eph=f"{3600 * (kept + failed) / max(el, 1e-9):.0f}/h")
     wall = time.perf_counter() - t0
     return {"out": str(out), "episodes_run": int(len(todo)), "kept": kept, "failed": failed, "steps": steps_total,
             "wall_s": round(wall, 2), "episodes_per_hour": round(3600 * len(todo) / wall, 1) if len(todo) else None}

@@ -129,3 +129,54 @@ def bench_planners(planners=("nearest", "utility", "nbvp", "tare"), batch: int =
             "max_steps": max_steps, "results": rows,
             "graph_step_only": {"env_steps_per_s": graph["env_steps_per_s"],
                                 "ms_per_batch_step": graph["ms_per_batch_step"]}}
+
+
+def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int = 64,
+                 maps: str = "generated:16:0", max_steps: int = STEP_CAP, seed: int = 0,
+                 cfg: EnvConfig | None = None) -> dict:
+    """Episodes per hour of ``episodes`` episodes in batches of ``batch``, each run until
+    its longest episode ends (what ``demos`` does), beside the same episodes streamed
+    through ``batch`` slots (``planners.rollout.stream``: a slot takes the next episode as
+    its own ends). Both run the same episodes (keys, maps, starts; no graph records) after
+    an untimed compile; ``speedup`` is batched time over streamed time."""
+    from dare_jax.evaluation.harness import episode_keys
+    from dare_jax.planners import get_planner
+    from dare_jax.planners.rollout import compile_rollout, stream
+
+    cfg = dataclasses.replace(cfg or EnvConfig(), max_steps=max_steps)
+    _, free, start = resolve_maps(maps, cfg)
+    free, start = _tile(free, episodes), _tile(start, episodes)
+    keys = episode_keys(seed, episodes)
+    planner = get_planner(planner_name, cfg)
+
+    def setup(pos):
+        return keys[pos], jnp.asarray(free[pos]), jnp.asarray(start[pos])
+
+    t0 = time.perf_counter()  # compile: every program the stream calls (a start, the steps, a refill)
+    for _ in stream(planner, setup, batch + 1, cfg, 1, batch, record_graph=False):
+        pass
+    pad = -(-episodes // batch) * batch
+    idx = np.arange(pad) % episodes
+    compiled = compile_rollout(planner, *setup(idx[:batch]), cfg, max_steps)
+    compile_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    done = steps = 0
+    for _, final, _ in stream(planner, setup, episodes, cfg, max_steps, batch, record_graph=False):
+        done += int(final["done"])
+        steps += int(final["steps"])
+    stream_s = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    b_steps = 0
+    for a in range(0, pad, batch):
+        st, _ = compiled(*setup(idx[a:a + batch]))
+        b_steps += int(np.asarray(st.steps)[:max(0, min(batch, episodes - a))].sum())
+    batched_s = time.perf_counter() - t0
+    if b_steps != steps:
+        raise RuntimeError(f"the streamed episodes took {steps} steps, the batched ones {b_steps}")
+    return {"planner": planner_name, "device": jax.devices()[0].device_kind, "batch": batch, "episodes": episodes, "mean_steps": round(steps / episodes, 1),
+            "success_rate": round(done / episodes, 4), "compile_s": round(compile_s, 2),
+            "streamed": {"wall_s": round(stream_s, 2), "episodes_per_hour": round(3600 * episodes / stream_s, 1)},
+            "batched": {"wall_s": round(batched_s, 2), "episodes_per_hour": round(3600 * episodes / batched_s, 1)},
+            "speedup": round(batched_s / stream_s, 3)}

@@ -3,7 +3,10 @@
 ``rollout``: the loop is a ``lax.while_loop`` that ends when every episode is done or the
 step cap is reached (a done episode idles at no cost to its result, but its slot computes
 until the batch's longest episode ends). ``stream``: many episodes through a fixed number
-of slots, a slot refilled with the next episode as soon as its own ends.
+of slots, a slot refilled with the next episode as soon as its own ends. For the
+ground-truth planner on a CPU, streaming is measured slower than batches
+(docs/experiments/demos-slot-refill.md): an ended slot costs most of a running one, and
+episodes at different stages make each vmapped step as long as its slowest slot.
 """
 
 from __future__ import annotations
@@ -142,19 +145,21 @@ def _start_jit(planner: Planner, params, keys, free, start, cfg: EnvConfig):
 
 @functools.partial(jax.jit, static_argnames=("planner", "cfg", "chunk", "record_graph"))
 def _advance(planner: Planner, params, states, pstates, active, n, cfg: EnvConfig, chunk: int, record_graph: bool):
-    """At most ``n`` (<= ``chunk``) steps of every slot, until no active slot is running."""
+    """At most ``n`` (<= ``chunk``) steps of every slot, until an active slot's episode ends
+    (its slot is refilled before the next call; at the call no active slot is done)."""
     trace0 = _empty_trace(planner, cfg, chunk, active.shape[0], record_graph)
     return _steps(planner, cfg, record_graph, params, states, pstates, trace0, n,
-                  lambda s: jnp.any(active & ~s.done))
+                  lambda s: ~jnp.any(active & s.done))
 
 
 @jax.jit
-def _refill(mask, new, old):
+def _put(j, new, old):
+    """``old`` with slot ``j`` replaced by the one-episode batch ``new``."""
     def one(a, b):
         if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
             return jax.random.wrap_key_data(one(jax.random.key_data(a), jax.random.key_data(b)),
                                             impl=jax.random.key_impl(a))
-        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+        return jax.lax.dynamic_update_index_in_dim(b, a[0], j, 0)
 
     return jax.tree_util.tree_map(one, new, old)
 
@@ -170,7 +175,9 @@ def stream(planner: Planner, setup, n: int, cfg: EnvConfig, n_steps: int, batch:
     (keys, free, start) of those episodes, as ``rollout`` takes them.
 
     An episode's result is that of ``rollout`` on its own key, map and start (a slot does not
-    see the others; tested), so which slot runs it does not matter. Yields, as episodes end
+    see the others; tested), so which slot runs it does not matter. The steps run on the
+    device until an episode ends (at most ``chunk`` at a time); the freed slot takes a fresh
+    episode, reset alone. Yields, as episodes end
     (in a fixed order: by step, then slot), ``(i, final, trace)``: the episode's position,
     its final ``FINAL_FIELDS`` as NumPy scalars and its ``Trace`` rows (one per step called,
     NumPy, leading axis the episode's steps; ``rollout``'s rows for that episode).
@@ -203,10 +210,6 @@ def stream(planner: Planner, setup, n: int, cfg: EnvConfig, n_steps: int, batch:
                 slot[j] = next(queue, -1)
                 if slot[j] >= 0:
                     ended.append(j)
-        if ended:
-            idx = first.copy()
-            idx[ended] = slot[ended]
-            mask = np.zeros(batch, bool)
-            mask[ended] = True
-            new_states, new_pstates = _start_jit(planner, params, *setup(idx), cfg)
-            states, pstates = _refill(jnp.asarray(mask), (new_states, new_pstates), (states, pstates))
+        for j in ended:  # a fresh episode in each freed slot (a reset of one episode, not of the batch)
+            new = _start_jit(planner, params, *setup(slot[j:j + 1]), cfg)
+            states, pstates = _put(jnp.int32(j), new, (states, pstates))
