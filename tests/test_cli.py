@@ -221,7 +221,8 @@ def test_card_remakes_the_corpus_commands():
     part = {"producer": "dare_jax.data.demos", "maps": "M", "skip_maps": 100, "episodes": 4000, "seed": 0,
             "max_steps": 256, "random_start": True, "shard": "0/4"}
     assert _demos_command("c/p0", part) == ("dare-jax demos --maps M --skip-maps 100 --episodes 4000 --seed 0 "
-                                            "--max-steps 256 --shard 0/4 --out c/p0")
+                                            "--max-steps 256 --batch 16 --shard 0/4 --out c/p0")
+    assert "--batch 1 " in _demos_command("c/p0", {**part, "batch": 1})
     dag = {**part, "episodes": 320, "seed": 1, "first_episode": 100000, "takeover": "w.npz", "takeover_max": 96}
     merged = {"merged": [{"corpus": "d.parts/part-0", "meta": {**dag, "shard": "0/2"}},
                          {"corpus": "d.parts/part-1", "meta": {**dag, "shard": "1/2"}}]}

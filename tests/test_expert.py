@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dare_jax.core.errors import DareError
 from dare_jax.data.demos import generate
 from dare_jax.data.info import corpus_info
 from dare_jax.data.reader import CorpusReader
@@ -60,6 +61,8 @@ def test_demos_generate_resume_and_read(tmp_path):
     assert r1["kept"] + r1["failed"] == 2
     again = generate("generated:3:0", 4, 0, out, cfg, shard="0/2", batch=2, shard_episodes=1)
     assert again["episodes_run"] == 0  # resumed: nothing to redo
+    with pytest.raises(DareError, match="batch is 2 in the corpus but 1"):  # the batch size is an argument
+        generate("generated:3:0", 4, 0, out, cfg, shard="0/2", batch=1, shard_episodes=1)
     info = corpus_info([out])
     assert info["episodes"] == r1["kept"]
     reader = CorpusReader([out], cfg, split="all")
@@ -72,6 +75,21 @@ def test_demos_generate_resume_and_read(tmp_path):
         ep = reader.read_episode(e["index"])
         for t in range(int(ep["steps"]) - 1):
             assert nbr[ep["robot"][t], ep["action"][t]] == ep["robot"][t + 1]
+
+
+def test_demos_corpus_without_a_batch_record_resumes_at_its_batch(tmp_path):
+    """A corpus whose manifest predates the batch record was made at batch 16: it resumes at
+    16 and is refused at another batch size, by name."""
+    from dare_jax.data.manifest import DEMOS_LEGACY_BATCH, MANIFEST
+
+    out = tmp_path / "corpus"
+    generate("generated:3:0", 0, 0, out, TINY, batch=DEMOS_LEGACY_BATCH)
+    m = json.loads((out / MANIFEST).read_text())
+    del m["meta"]["batch"]
+    (out / MANIFEST).write_text(json.dumps(m))
+    assert generate("generated:3:0", 0, 0, out, TINY, batch=DEMOS_LEGACY_BATCH)["episodes_run"] == 0
+    with pytest.raises(DareError, match=f"made at --batch {DEMOS_LEGACY_BATCH}.*resume it with --batch"):
+        generate("generated:3:0", 0, 0, out, TINY, batch=1)
 
 
 @pytest.mark.slow  # two worker processes, each compiling the expert, three times: ~1.5 min

@@ -40,32 +40,39 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 
-def expert(maps: str = "generated:16:0", batch: int = 16, episodes: int = 48, max_steps: int = STEP_CAP,
-           seed: int = 0, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Ground-truth planner: episodes per hour and seconds per planning step, in batches as
-    ``demos`` runs them, and beside that streamed (a slot refilled as its episode ends).
+def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episodes: int = 32,
+           max_steps: int = STEP_CAP, seed: int = 0,
+           json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Ground-truth planner: episodes per hour and seconds per planning step at each batch
+    size, in batches as ``demos`` runs them and, beside that, streamed (a slot refilled as
+    its episode ends). The headline is the fastest batch.
 
     Args:
         maps: the maps (a folder, a file or ``generated:N:SEED``), taken in turn by the episodes.
-        batch: episodes run at once.
-        episodes: episodes timed, in batches and then streamed (the same ones).
+        batch: batch sizes, each timed on the same episodes.
+        episodes: episodes timed at each batch size, in batches and then streamed.
         max_steps: the step cap of an episode.
         seed: the episodes' keys.
     """
     from dare_jax.core.errors import DareError
     from dare_jax.evaluation.bench import bench_stream
 
-    if episodes < batch:
-        raise DareError(f"--episodes ({episodes}) must be at least --batch ({batch}): a slot must be refilled")
-    res = bench_stream("optimal", batch=batch, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)
-    steps = res["mean_steps"] * episodes
-    out = {"benchmark": "expert", "device": res["device"], "batch": batch, "episodes": episodes, "maps": maps,
-           "episodes_per_hour": res["batched"]["episodes_per_hour"],
-           "s_per_planning_step": round(res["batched"]["wall_s"] / steps, 5),
-           "wall_s": res["batched"]["wall_s"],
-           "streamed": {**res["streamed"], "s_per_planning_step": round(res["streamed"]["wall_s"] / steps, 5)},
-           "streamed_speedup": res["speedup"],
-           "mean_steps": res["mean_steps"], "success_rate": res["success_rate"], "compile_s": res["compile_s"],
+    if episodes < max(batch):
+        raise DareError(f"--episodes ({episodes}) must be at least the largest --batch ({max(batch)})")
+    rows = []
+    for b in batch:
+        res = bench_stream("optimal", batch=b, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)
+        steps = res["mean_steps"] * episodes
+        rows.append({"batch": b, "episodes_per_hour": res["batched"]["episodes_per_hour"],
+                     "s_per_planning_step": round(res["batched"]["wall_s"] / steps, 5),
+                     "wall_s": res["batched"]["wall_s"],
+                     "streamed": {**res["streamed"], "s_per_planning_step": round(res["streamed"]["wall_s"] / steps, 5)},
+                     "streamed_speedup": res["speedup"], "mean_steps": res["mean_steps"],
+                     "success_rate": res["success_rate"], "compile_s": res["compile_s"]})
+    best = max(rows, key=lambda r: r["episodes_per_hour"])
+    out = {"benchmark": "expert", "device": res["device"], "maps": maps, "episodes": episodes,
+           "episodes_per_hour": best["episodes_per_hour"], "s_per_planning_step": best["s_per_planning_step"],
+           "best_batch": best["batch"], "mean_steps": best["mean_steps"], "results": rows,
            "authors_reference": {"episodes_per_hour_two_processes": 69, "s_per_planning_step": 1.25}}
     print(json.dumps(out, indent=None if json_out else 2))
 

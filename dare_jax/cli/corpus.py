@@ -14,7 +14,7 @@ from dare_jax.core.jsonsafe import finite_or_none
 
 
 def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: Path = Path("corpora/demo"),
-          shard: str | None = None, workers: int = 1, batch: int = 16, max_steps: int = STEP_CAP,
+          shard: str | None = None, workers: int = 1, batch: int = 1, max_steps: int = STEP_CAP,
           random_start: bool = True, shard_episodes: int = 64,
           limit: Annotated[int | None, tyro.conf.arg(aliases=("--limit-maps",))] = None,
           skip_maps: int = 0, first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64,
@@ -38,7 +38,7 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
         out: the corpus folder (resumable: a rerun continues where it stopped).
         shard: ``i/N``: this process writes shard i of N (one per machine; merge them).
         workers: W processes on this machine, one shard each, merged into OUT.
-        batch: episodes rolled out together.
+        batch: episodes rolled out together (1 is the fastest on a CPU: a vmapped step waits on its slowest episode).
         max_steps: the step cap of an episode (a capped episode is recorded as failed).
         random_start: start each episode at a random free cell (else at the map's start).
         shard_episodes: episodes per shard file.

@@ -21,6 +21,8 @@ from tqdm.auto import tqdm
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.core.stop import check_stop
+from dare_jax.data.manifest import DEMOS_LEGACY_BATCH as LEGACY_BATCH
+from dare_jax.data.manifest import MANIFEST, load_manifest
 from dare_jax.data.reader import episode_range
 from dare_jax.data.store import CorpusWriter
 from dare_jax.maps.sources import resolve_maps
@@ -49,7 +51,7 @@ def episode_setup(seed: int, indices: np.ndarray, free: np.ndarray, start: np.nd
 
 
 def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, shard: str | None = None,
-             batch: int = 16, random_start: bool = True, shard_episodes: int = 64,
+             batch: int = 1, random_start: bool = True, shard_episodes: int = 64,
              planner: str = "optimal", limit_maps: int | None = None, skip_maps: int = 0,
              first_episode: int = 0, takeover: str | None = None, takeover_max: int = 64,
              load_weights=None) -> dict:
@@ -76,7 +78,15 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
     meta = {"producer": "dare_jax.data.demos", "planner": planner, "maps": maps, "n_maps": len(names),
             "skip_maps": skip_maps,
             "episodes": episodes, "seed": seed, "shard": shard, "random_start": random_start,
-            "max_steps": cfg.max_steps}
+            "max_steps": cfg.max_steps, "batch": batch}
+    if (out / MANIFEST).is_file():
+        stored = load_manifest(out)["meta"]
+        if stored.get("producer") == meta["producer"] and "batch" not in stored:
+            # made before the batch size was recorded, at the batch size then the default
+            if batch != LEGACY_BATCH:
+                raise DareError(f"corpus {out} was made at --batch {LEGACY_BATCH} (its manifest predates the "
+                                f"batch record); resume it with --batch {LEGACY_BATCH}")
+            del meta["batch"]
     if first_episode:
         meta["first_episode"] = first_episode
     if takeover:

@@ -37,6 +37,8 @@ from dare_jax.core.errors import DareError
 FORMAT = "dare_jax.corpus"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+# a demos corpus whose meta has no "batch" was made at this batch size (the default then)
+DEMOS_LEGACY_BATCH = 16
 TMP_SUFFIX = ".tmp"
 SHARD_RE = re.compile(r"^shard-(\d{6,})\.npz$")
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from dare_jax.core.errors import DareError
 from dare_jax.data.info import corpus_info
+from dare_jax.data.manifest import DEMOS_LEGACY_BATCH
 
 
 def training_time(run: Path, gap_s: float = 600.0) -> dict:
@@ -72,7 +73,8 @@ def _demos_command(path: str, meta: dict) -> str:
     if meta.get("producer") != "dare_jax.data.demos":
         return f"# {path}: written by {meta.get('producer', 'an unknown producer')}"
     cmd = (f"dare-jax demos --maps {meta['maps']} --skip-maps {meta.get('skip_maps', 0)} "
-           f"--episodes {meta['episodes']} --seed {meta['seed']} --max-steps {meta['max_steps']}")
+           f"--episodes {meta['episodes']} --seed {meta['seed']} --max-steps {meta['max_steps']} "
+           f"--batch {meta.get('batch', DEMOS_LEGACY_BATCH)}")
     if not meta.get("random_start", True):
         cmd += " --no-random-start"
     if meta.get("first_episode"):
