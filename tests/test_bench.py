@@ -32,7 +32,8 @@ def test_bench_stream_times_the_same_episodes_both_ways():
     assert res["episodes"] == 5 and 0 < res["mean_steps"] <= 8  # the same step total both ways, or it raises
     for way in ("streamed", "batched"):
         assert res[way]["wall_s"] > 0 and res[way]["episodes_per_hour"] > 0
-    assert res["speedup"] == pytest.approx(res["batched"]["wall_s"] / res["streamed"]["wall_s"], rel=0.05)
+    b, st = res["batched"]["wall_s"], res["streamed"]["wall_s"]  # rounded to 10 ms
+    assert (b - 0.005) / (st + 0.005) <= res["speedup"] <= (b + 0.005) / max(st - 0.005, 1e-9)
 
 
 @pytest.mark.slow  # three compiles of a whole RL iteration: ~2 min on 2 cores
