@@ -28,7 +28,6 @@ from dare_jax.graph.graph import INF
 from dare_jax.maps.sources import dare_maps_dir, resolve_maps
 from dare_jax.planners import expert as X
 from dare_jax.planners import rollout as R
-from dare_jax.planners.tour import solve_open_tour
 
 
 def main() -> None:
@@ -83,9 +82,7 @@ def main() -> None:
     robot = s.graph.robot
 
     def tour(chosen, k):
-        (slots,) = jnp.nonzero(chosen, size=v, fill_value=0)
-        active = jnp.arange(v) < chosen.sum()
-        return solve_open_tour(prep.apsp[robot, slots], prep.apsp[slots][:, slots], active, iters, 1, k)[1]
+        return X.viewpoint_tour(prep.apsp, robot, chosen, v, iters, 1, k)[1]
 
     k_tour = jax.random.split(jax.random.PRNGKey(a.seed + 1), tries)
     timed("tours_vmapped", lambda c, k: jax.vmap(tour)(c, k), covers, k_tour)

@@ -62,11 +62,7 @@ def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episo
     rows = []
     for b in batch:
         res = bench_stream("optimal", batch=b, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)
-        steps = res["mean_steps"] * episodes
-        rows.append({"batch": b, "episodes_per_hour": res["batched"]["episodes_per_hour"],
-                     "s_per_planning_step": round(res["batched"]["wall_s"] / steps, 5),
-                     "wall_s": res["batched"]["wall_s"],
-                     "streamed": {**res["streamed"], "s_per_planning_step": round(res["streamed"]["wall_s"] / steps, 5)},
+        rows.append({"batch": b, **res["batched"], "streamed": res["streamed"],
                      "streamed_speedup": res["speedup"], "mean_steps": res["mean_steps"],
                      "success_rate": res["success_rate"], "compile_s": res["compile_s"]})
     best = max(rows, key=lambda r: r["episodes_per_hour"])

@@ -171,12 +171,17 @@ def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int =
     b_steps = 0
     for a in range(0, pad, batch):
         st, _ = compiled(*setup(idx[a:a + batch]))
-        b_steps += int(np.asarray(st.steps)[:max(0, min(batch, episodes - a))].sum())
+        b_steps += int(np.asarray(st.steps)[:episodes - a].sum())  # the padding's copies not counted
     batched_s = time.perf_counter() - t0
     if b_steps != steps:
         raise RuntimeError(f"the streamed episodes took {steps} steps, the batched ones {b_steps}")
-    return {"planner": planner_name, "device": jax.devices()[0].device_kind, "batch": batch, "episodes": episodes, "mean_steps": round(steps / episodes, 1),
-            "success_rate": round(done / episodes, 4), "compile_s": round(compile_s, 2),
-            "streamed": {"wall_s": round(stream_s, 2), "episodes_per_hour": round(3600 * episodes / stream_s, 1)},
-            "batched": {"wall_s": round(batched_s, 2), "episodes_per_hour": round(3600 * episodes / batched_s, 1)},
+    return {"planner": planner_name, "device": jax.devices()[0].device_kind, "batch": batch, "episodes": episodes,
+            "mean_steps": round(steps / episodes, 1), "success_rate": round(done / episodes, 4),
+            "compile_s": round(compile_s, 2),
+            "streamed": _timing(stream_s, episodes, steps), "batched": _timing(batched_s, episodes, steps),
             "speedup": round(batched_s / stream_s, 3)}
+
+
+def _timing(wall_s: float, episodes: int, steps: int) -> dict:
+    return {"wall_s": round(wall_s, 2), "episodes_per_hour": round(3600 * episodes / wall_s, 1),
+            "s_per_planning_step": round(wall_s / steps, 5)}

@@ -196,6 +196,17 @@ def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.A
     return jnp.concatenate([gt_bits, b_bits], -1), live, points
 
 
+def viewpoint_tour(apsp: jax.Array, robot: jax.Array, chosen: jax.Array, max_viewpoints: int, iters: int,
+                   restarts: int, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The shortest open tour from ``robot`` through the ``chosen`` viewpoints (bool[N]) ->
+    (its first viewpoint's slot, -1 for none; its length, INF for no viewpoint)."""
+    (slots,) = jnp.nonzero(chosen, size=max_viewpoints, fill_value=0)
+    active = jnp.arange(max_viewpoints) < chosen.sum()
+    order, cost = solve_open_tour(apsp[robot, slots], apsp[slots][:, slots], active, iters, restarts, key)
+    first = jnp.where(order[0] >= 0, slots[jnp.maximum(order[0], 0)], -1)
+    return first, jnp.where(active.any(), cost, INF)
+
+
 TIE_M = 1e-2  # paths within this many metres of the shortest count as ties
 
 
@@ -255,15 +266,8 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
             jax.random.split(k_try, tries))
         covers = jnp.where(same, jnp.broadcast_to(es.last_chosen, covers.shape), covers)
 
-        def tour(chosen, k):
-            (slots,) = jnp.nonzero(chosen, size=v, fill_value=0)
-            active = jnp.arange(v) < chosen.sum()
-            d = prep.apsp[slots][:, slots]
-            order, cost = solve_open_tour(prep.apsp[robot, slots], d, active, tour_iters, restarts, k)
-            first = jnp.where(order[0] >= 0, slots[jnp.maximum(order[0], 0)], -1)
-            return first, jnp.where(active.any(), cost, INF)
-
-        firsts, costs = jax.vmap(tour)(covers, jax.random.split(k_tour, tries))
+        firsts, costs = jax.vmap(lambda c, k: viewpoint_tour(prep.apsp, robot, c, v, tour_iters, restarts, k))(
+            covers, jax.random.split(k_tour, tries))
         best = jnp.argmin(costs)
         # Nothing new seen since the last step: keep heading for the last target while it
         # still covers something (re-solving from the next node can flip the tour's first

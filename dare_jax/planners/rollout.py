@@ -197,7 +197,7 @@ def stream(planner: Planner, setup, n: int, cfg: EnvConfig, n_steps: int, batch:
         t, states, pstates, rows = _advance(planner, params, states, pstates, jnp.asarray(active), jnp.int32(m),
                                             cfg, chunk, record_graph)
         t = int(t)
-        rows = jax.tree_util.tree_map(lambda x: np.asarray(x[:t]), rows)
+        rows = jax.tree_util.tree_map(lambda x: np.asarray(x)[:t], rows)  # sliced on the host: no op per t
         age[active] += t
         final = {k: np.asarray(getattr(states, k)) for k in FINAL_FIELDS}
         ended = []
