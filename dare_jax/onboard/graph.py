@@ -66,16 +66,21 @@ class GraphSettings:
 
 
 class _Segments:
-    """Cell offsets of many segments in one array (CSR): segment s is ``dx/dy[start[s]:start[s] + length[s]]``."""
+    """Cell offsets of many segments as one table: row s holds segment s's (dx, dy) offsets,
+    padded to the longest with (0, 0), the segment's base cell (free wherever it is tested)."""
 
     def __init__(self, segs: list[list[tuple[int, int]]]):
         self.length = np.array([len(s) for s in segs], np.int64)
-        self.start = np.concatenate([[0], np.cumsum(self.length)[:-1]]).astype(np.int64)
-        cells = np.array([c for s in segs for c in s], np.int64).reshape(-1, 2)
-        self.dx, self.dy = cells[:, 0], cells[:, 1]
+        width = max(1, int(self.length.max(initial=0)))
+        self.dx = np.zeros((len(segs), width), np.int64)
+        self.dy = np.zeros((len(segs), width), np.int64)
+        for i, seg in enumerate(segs):
+            if seg:
+                self.dx[i, :len(seg)], self.dy[i, :len(seg)] = np.array(seg, np.int64).T
         self._flat: dict[int, np.ndarray] = {}
 
     def flat(self, w: int) -> np.ndarray:
+        """Flat cell offsets [S, L] in a grid ``w`` cells wide (cached for the last width)."""
         if w not in self._flat:
             self._flat = {w: self.dy * w + self.dx}
         return self._flat[w]
@@ -129,13 +134,11 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Segments, w: int) -> np.ndarray:
-    """bool[m]: every cell of segment ``seg[i]`` (offsets from flat cell ``base[i]``) is free."""
-    lengths = table.length[seg]
-    item, within = _expand(lengths)
-    cells = base[item] + table.flat(w)[table.start[seg][item] + within]
-    blocked = np.concatenate([[0], np.cumsum(~np.take(free_flat, cells, mode="clip"), dtype=np.int64)])
-    ends = np.cumsum(lengths)
-    return blocked[ends] == blocked[ends - lengths]
+    """bool[m]: every cell of segment ``seg[i]`` (offsets from the free flat cell ``base[i]``)
+    is free: one gather of the padded table's rows (the padding tests the base cell)."""
+    cells = table.flat(w)[seg]
+    cells += base[:, None]
+    return np.take(free_flat, cells, mode="clip").all(1)
 
 
 # ---- connectivity ----------------------------------------------------------------------------

@@ -368,38 +368,43 @@ class NoiseModel:
                 for ti, t in enumerate(key)}
 
     def eps(self, x: np.ndarray, t: int, tables: dict) -> np.ndarray:
-        """Predicted noise float32[Tp, A] for noisy actions ``x [Tp, A]`` at step ``t``
-        (``tables`` from ``prepare`` with ``t`` among its timesteps)."""
+        """Predicted noise float32[..., Tp, A] for noisy actions ``x [Tp, A]`` or a batch of
+        them ``[V, Tp, A]`` (one condition; the samples' rows go through each product
+        together) at step ``t`` (``tables`` from ``prepare`` with ``t`` among its timesteps)."""
         p = self.p
         d, nh = self.d, self.heads
         dh = d // nh
-        tp = x.shape[0]
-        h = dense(np.asarray(x, F32), p["input_emb"]) + p["pos_emb"][0, :tp]
+        x = np.asarray(x, F32)
+        lead, tp = x.shape[:-2], x.shape[-2]
+        nv = int(np.prod(lead, dtype=np.int64))
+        rows = nv * tp
+        h = dense(x.reshape(rows, -1), p["input_emb"])  # [V * T, d], sample-major
+        h = (h.reshape(nv, tp, d) + p["pos_emb"][0, :tp]).reshape(rows, d)
         s_mem = 1 + self.mc.obs_horizon
         sb = self.self_bias[:tp, :tp]
         for lp, (a, cm, b) in zip(self.layers, tables[int(t)]):
-            # causal self-attention (queries pre-scaled by 1 / sqrt(dh))
-            qkv = normalize(h) @ lp["qkv"]  # [3, T, d]
+            # causal self-attention within each sample (queries pre-scaled by 1 / sqrt(dh))
+            qkv = normalize(h) @ lp["qkv"]  # [3, V * T, d]
             qkv += lp["qkv_b"]
-            q = qkv[0].reshape(tp, nh, dh).transpose(1, 0, 2)
-            k = qkv[1].reshape(tp, nh, dh).transpose(1, 2, 0)
-            v = qkv[2].reshape(tp, nh, dh).transpose(1, 0, 2)
+            q = qkv[0].reshape(nv, tp, nh, dh).transpose(0, 2, 1, 3)
+            k = qkv[1].reshape(nv, tp, nh, dh).transpose(0, 2, 3, 1)
+            v = qkv[2].reshape(nv, tp, nh, dh).transpose(0, 2, 1, 3)
             s = q @ k
             s += sb
-            o = (_softmax_rows(s) @ v).transpose(1, 0, 2).reshape(tp, d)
+            o = (_softmax_rows(s) @ v).transpose(0, 2, 1, 3).reshape(rows, d)
             h += dense(o, lp["out"])
             # cross-attention over the condition tokens, folded (bias and mask in cm, out bias in b)
-            s = (normalize(h) @ a).reshape(tp, nh, s_mem)
+            s = (normalize(h) @ a).reshape(nv, tp, nh, s_mem)
             s += cm[:tp]
-            h += _softmax_rows(s).reshape(tp, nh * s_mem) @ b
+            h += _softmax_rows(s).reshape(rows, nh * s_mem) @ b
             # FFN
-            f = normalize(h) @ lp["fc1"]  # [blocks, T, c]
+            f = normalize(h) @ lp["fc1"]  # [blocks, V * T, c]
             f += lp["fc1_b"]
             h += (gelu(f) @ lp["fc2"]).sum(0)
             h += lp["fc2_b"]
         out = normalize(h) @ self.head
         out += self.head_b
-        return out
+        return out.reshape(*lead, tp, -1)
 
 
 # ---- sampler ---------------------------------------------------------------------------------
@@ -444,11 +449,15 @@ class Policy:
         self.noise.step_tables(self.timesteps)
 
     def sample(self, cond: np.ndarray, noise: np.ndarray | None = None,
-               rng: np.random.Generator | None = None) -> np.ndarray:
-        """Denoised actions float32[Tp, A] for ``cond [To, d]``."""
+               rng: np.random.Generator | None = None, votes: int | None = None) -> np.ndarray:
+        """Denoised actions float32[Tp, A] for ``cond [To, d]``, or ``votes`` of them
+        [votes, Tp, A] denoised together from independent noise (``noise`` of that shape,
+        else drawn from ``rng``; the condition's tables are built once)."""
         tables = self.noise.prepare(cond, self.timesteps)
+        shape = (self.mc.pred_horizon, self.mc.action_dim) if votes is None else \
+            (int(votes), self.mc.pred_horizon, self.mc.action_dim)
         if noise is not None:
-            noise = np.asarray(noise, F32).reshape(self.mc.pred_horizon, self.mc.action_dim)
+            noise = np.asarray(noise, F32).reshape(shape)
         ac = self.alphas_cumprod
 
         def eps(x, t):
@@ -457,5 +466,5 @@ class Policy:
                 out = ((x - np.sqrt(ac[t]) * np.clip(out, -1.0, 1.0)) / np.sqrt(F32(1) - ac[t])).astype(F32)
             return out
 
-        return ddim_sample(eps, ac, self.ddim_steps, (self.mc.pred_horizon, self.mc.action_dim), noise, rng)
+        return ddim_sample(eps, ac, self.ddim_steps, shape, noise, rng)
 

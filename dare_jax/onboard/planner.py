@@ -254,9 +254,8 @@ class OnboardPlanner:
             noise = (np.float32(temp) * eps).astype(np.float32)
             noise = noise if self.votes > 1 else noise[0]
         picks = []
-        for v in range(self.votes):
-            x = self.policy.sample(cond, noise=None if noise is None else (noise[v] if self.votes > 1 else noise),
-                                   rng=self.rng)
+        xs = self.policy.sample(cond, noise=noise, rng=self.rng, votes=self.votes)  # [votes, Tp, A]
+        for x in xs:
             hops = decode_actions(x, self.radius)[self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
             decoded = int(hops[0])
             ok = bool(g.edge[g.robot, decoded])
