@@ -55,6 +55,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("demos", corpus.demos),
     Command("info", corpus.info, group="demos", jax=False),
     Command("train", train.train),
+    Command("distill", train.distill),
     Command("sweep", train.sweep),
     Command("export", train.export),
     Command("train-rl", train.train_rl),

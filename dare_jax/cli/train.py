@@ -80,6 +80,62 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
     print(json.dumps(finite_or_none(res[0])))
 
 
+def distill(teacher: tyro.conf.Positional[str], data: list[Path], out: Path, ddim_steps: int = 1,
+            teacher_steps: int | None = None, config: Preset = "cpu", steps: int | None = 2000, seed: int = 0,
+            resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
+            rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
+    """Distil a DARE weights file (the teacher) into a few-step student; resumable with ``--resume``.
+
+    The student is the teacher's model sampling in ``--ddim-steps`` (1 or 2: one network
+    call per step) and predicting the clean sample. It starts as the teacher, keeps the
+    teacher's encoder (frozen), and its noise model learns to reproduce, from the same
+    initial noise, the teacher's ``--teacher-steps`` DDIM sample (unset: the teacher's own
+    steps) on the observations of the corpus; the noise's scale is drawn uniformly from
+    [``distill_temperature``, 1] (``--set distill_temperature=0.5``, the default), so the
+    student also follows the teacher at lower sampling temperatures. A training run in
+    every other way (``train``): its folder, checkpoints, logs and closed-loop checks;
+    export the student with ``dare-jax export OUT`` (with the teacher's ``--votes``,
+    ``--temperature`` and ``--hot-after``).
+
+    Args:
+        teacher: the teacher's weights (an exported .npz or a RUN folder).
+        data: corpus folders (``demos`` output) whose observations the student learns on.
+        out: the run folder.
+        ddim_steps: the student's DDIM steps.
+        teacher_steps: the teacher's DDIM steps for the targets (unset: its own).
+        config: the training preset (optimiser, batch, logging); the model is the teacher's.
+        steps: training steps of the schedule.
+        seed: seed of the data order and the noise.
+        resume: continue the run in OUT from its newest intact checkpoint.
+        lr: peak learning rate (unset: the preset's).
+        batch: samples per step (unset: the preset's).
+        stop_at: end this session at step N of the ``--steps`` schedule (resume later).
+        rollout_maps: maps of the closed-loop checks during training (default: the corpus's).
+        rollout_every: steps between closed-loop checks (0: none; default: the preset's).
+        set: FIELD=VALUE overrides of training config fields.
+    """
+    from dare_jax.runs.runtime import maybe_initialize_distributed
+    from dare_jax.train.loop import RunSpec
+    from dare_jax.train.loop import train as run
+
+    maybe_initialize_distributed()
+    from dare_jax.core.model_config import preset
+    from dare_jax.train.weights import load_weights
+
+    _, tc = preset(config)
+    overrides = parse_overrides(set)
+    if teacher_steps is None:
+        teacher_steps = load_weights(teacher)[0].ddim_steps
+    overrides.update(ddim_steps=ddim_steps, teacher_steps=teacher_steps)
+    if batch is not None:
+        overrides["batch_size"] = batch
+    if rollout_every is not None:
+        overrides["rollout_every"] = rollout_every
+    res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
+              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps, teacher=teacher)
+    print(json.dumps(finite_or_none(res[0])))
+
+
 def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
     """Run a grid of training runs from a sweep file (runs sharing shapes train under one jit).
 

@@ -18,13 +18,16 @@ import jax.numpy as jnp
 from dare_jax.core.schedule import cosine_schedule, ddim_timesteps
 
 
-def as_epsilon(out: jax.Array, x: jax.Array, t, alphas_cumprod, prediction: str = "epsilon") -> jax.Array:
+def as_epsilon(out: jax.Array, x: jax.Array, t, alphas_cumprod, prediction: str = "epsilon",
+               clip: bool = True) -> jax.Array:
     """The noise-model output as epsilon: itself, or (``prediction="sample"``) the epsilon
-    that makes the clipped x0 prediction exact: (x - sqrt(a_t) clip(x0)) / sqrt(1 - a_t)."""
+    that makes the clipped x0 prediction exact: (x - sqrt(a_t) clip(x0)) / sqrt(1 - a_t)
+    (``clip=False``: the raw x0 prediction, e.g. for a loss that needs its gradient)."""
     if prediction == "epsilon":
         return out
     a_t = jnp.asarray(alphas_cumprod)[t]
-    return (x - jnp.sqrt(a_t) * jnp.clip(out, -1.0, 1.0)) / jnp.sqrt(1 - a_t)
+    x0 = jnp.clip(out, -1.0, 1.0) if clip else out
+    return (x - jnp.sqrt(a_t) * x0) / jnp.sqrt(1 - a_t)
 
 
 def _start(k0, shape, x_init):

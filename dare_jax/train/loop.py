@@ -103,6 +103,15 @@ def new_states(mc: ModelConfig, tc: TrainConfig, cfg: EnvConfig, seeds: list[int
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
+def with_params(states: TrainState, params, what: str) -> TrainState:
+    """``states`` with params and EMA replaced by ``params`` (every run; the same tree)."""
+    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(run_index(states, 0).params):
+        raise DareError(f"{what}: its parameter tree does not match this model's")
+    stacked = jax.tree_util.tree_map(lambda x, ref: jnp.broadcast_to(jnp.asarray(x, ref.dtype), ref.shape),
+                                     params, states.params)
+    return states.replace(params=stacked, ema=jax.tree_util.tree_map(jnp.array, stacked))
+
+
 def init_from(states: TrainState, weights: str, mc: ModelConfig, cfg: EnvConfig) -> TrainState:
     """``states`` with params and EMA replaced by the weights of ``weights`` (every run).
     A model with more encoder / noise-model layers than ``weights`` is grown: the new layers
@@ -123,11 +132,7 @@ def init_from(states: TrainState, weights: str, mc: ModelConfig, cfg: EnvConfig)
         print(f"--init {weights}: grown " + ", ".join(f"{k} {v} -> {getattr(mc, k)}" for k, v in mc_w.to_dict().items()
                                                      if getattr(mc, k) != v)
               + " (the new layers start as the identity)", flush=True)
-    if jax.tree_util.tree_structure(params) != jax.tree_util.tree_structure(fresh):
-        raise DareError(f"--init {weights}: its parameter tree does not match this model's")
-    stacked = jax.tree_util.tree_map(lambda x, ref: jnp.broadcast_to(jnp.asarray(x, ref.dtype), ref.shape),
-                                     params, states.params)
-    return states.replace(params=stacked, ema=jax.tree_util.tree_map(jnp.array, stacked))
+    return with_params(states, params, f"--init {weights}")
 
 
 def run_index(states, r: int):
@@ -152,7 +157,7 @@ def _check_config(run: Path, want: dict) -> None:
                 have[key] = cls(**have[key]).to_dict() if cls is EnvConfig else cls.from_dict(have[key]).to_dict()
             except (TypeError, DareError, ValueError):
                 pass
-    for key in ("model", "train", "env", "corpus", "seed", "lr", "init"):
+    for key in ("model", "train", "env", "corpus", "seed", "lr", "init", "teacher"):
         if key == "corpus" and "corpus" not in have:  # runs written before the fingerprint existed
             continue
         if have.get(key) != want.get(key):
@@ -273,6 +278,31 @@ class Plan:
     val_r: CorpusReader | None
     n_dev: int
     roll_maps: str | None
+    teacher: "Teacher | None" = None
+
+
+@dataclasses.dataclass
+class Teacher:
+    """The model a distillation run learns from: its weights file, config and parameters."""
+    path: str
+    mc: ModelConfig
+    params: dict
+
+
+def file_sha256(path: Path) -> str:
+    """A file's SHA-256 (a RUN folder: its config file's)."""
+    p = Path(path)
+    return hashlib.sha256((p / CONFIG_FILE if p.is_dir() else p).read_bytes()).hexdigest()[:16]
+
+
+def load_teacher(path: str, cfg: EnvConfig, tc: TrainConfig) -> Teacher:
+    """The teacher of a distillation run (an exported .npz or a RUN folder)."""
+    from dare_jax.train.weights import load_weights
+
+    tmc, params, _ = load_weights(path, cfg)
+    if tc.teacher_steps > tmc.diffusion_steps:
+        raise DareError(f"teacher_steps {tc.teacher_steps} exceeds the teacher's {tmc.diffusion_steps} diffusion steps")
+    return Teacher(str(path), tmc, params)
 
 
 @dataclasses.dataclass
@@ -309,10 +339,13 @@ class Meter:
     seen_t: float = dataclasses.field(default_factory=time.perf_counter)
 
 
-def configs(config: str, overrides: dict | None, steps: int | None) -> tuple[ModelConfig, TrainConfig]:
+def configs(config: str, overrides: dict | None, steps: int | None,
+            model: ModelConfig | None = None) -> tuple[ModelConfig, TrainConfig]:
     """The preset's model and train configs with ``overrides`` (fields of either) and
-    ``steps`` applied; an unknown field is an error."""
+    ``steps`` applied; an unknown field is an error. ``model`` replaces the preset's model
+    config (a distillation run's is its teacher's)."""
     mc, tc = preset(config)
+    mc = mc if model is None else model
     if overrides:
         mfields = {f.name for f in dataclasses.fields(ModelConfig)}
         unknown = set(overrides) - mfields - {f.name for f in dataclasses.fields(TrainConfig)}
@@ -347,13 +380,32 @@ def prepare_run_folder(out: Path, want: dict, resume: bool) -> None:
 
 
 def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: int | None, resume: bool,
-                 overrides: dict | None, init: str | None, rollout_maps: str | None) -> Plan:
+                 overrides: dict | None, init: str | None, rollout_maps: str | None,
+                 teacher: str | None = None) -> Plan:
     """Settles the configs, opens and checks the corpus (its action size, enough training
     samples, the batch divisible by the devices) and prepares each run's folder, its config
-    carrying the corpus fingerprint. Returns the Plan."""
-    mc, tc = configs(config, overrides, steps)
+    carrying the corpus fingerprint. With a ``teacher`` (distillation) the model config is
+    the teacher's with ``overrides`` applied (the student samples in its ``ddim_steps`` and
+    predicts the clean sample) and ``teacher_steps`` > 0. Returns the Plan."""
     data = [Path(p) for p in data]
     cfg, manifests = corpus_config(data)
+    tea = None
+    if teacher is not None:
+        if init:
+            raise DareError("a distillation run starts from its teacher: leave out --init")
+        tc0 = configs(config, overrides, steps)[1]
+        if tc0.teacher_steps <= 0:
+            raise DareError("distillation needs teacher_steps > 0 (the teacher's DDIM steps)")
+        tea = load_teacher(teacher, cfg, tc0)
+        mc, tc = configs(config, {"prediction": "sample", **(overrides or {})}, steps, model=tea.mc)
+        for f in dataclasses.fields(ModelConfig):
+            if f.name not in ("ddim_steps", "prediction") and getattr(mc, f.name) != getattr(tea.mc, f.name):
+                raise DareError(f"a student keeps its teacher's model except ddim_steps and prediction: "
+                                f"{f.name} {getattr(tea.mc, f.name)} -> {getattr(mc, f.name)}")
+    else:
+        mc, tc = configs(config, overrides, steps)
+        if tc.teacher_steps:
+            raise DareError(f"teacher_steps {tc.teacher_steps} needs a teacher: use `dare-jax distill`")
     if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         raise DareError(f"corpus {data[0]}: neighbour_radius {cfg.neighbour_radius} needs action_dim "
                         f"{2 * (2 * cfg.neighbour_radius + 1)}, the {config!r} model has {mc.action_dim}")
@@ -371,9 +423,11 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
                 "data": [str(p) for p in data], "corpus": corpus_fingerprint(manifests), "seed": r.seed, "lr": r.lr}
         if init:
             want["init"] = str(init)
+        if tea is not None:
+            want["teacher"] = {"path": tea.path, "sha256": file_sha256(Path(tea.path)), "model": tea.mc.to_dict()}
         prepare_run_folder(r.out, want, resume)
     roll_maps = rollout_maps if rollout_maps is not None else default_rollout_maps(manifests)
-    return Plan(config, mc, tc, cfg, data, manifests, train_r, val_r, n_dev, roll_maps)
+    return Plan(config, mc, tc, cfg, data, manifests, train_r, val_r, n_dev, roll_maps, tea)
 
 
 def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str | None,
@@ -387,6 +441,9 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
     if init:
         states = init_from(states, init, mc, cfg)
+    if plan.teacher is not None:  # the student starts as its teacher
+        states = with_params(states, plan.teacher.params, f"teacher {plan.teacher.path}")
+        plan.teacher.params = place_state(plan.teacher.params)
     states = place_state(states)  # the same state on every device of every process
     start, capacity = 0, 0
     if resume and any(m.latest_step() is not None for m in mgrs):
@@ -426,11 +483,13 @@ def validate(plan: Plan, group: Group, batches: Batches, step: int):
     Returns the losses [R], or None without a validation split."""
     if batches.val is None:
         return None
-    eval_fn, hops_fn, put = make_eval_loss(plan.mc), make_eval_hops(plan.mc), batches.put
+    tea = plan.teacher
+    eval_fn = make_eval_loss(plan.mc, plan.tc, tea.mc) if tea else make_eval_loss(plan.mc)
+    hops_fn, put = make_eval_hops(plan.mc), batches.put
     tot, hits = np.zeros(len(group.runs)), np.zeros(len(group.runs))
     for packs, actions in batches.val:
         g, a = FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions)
-        tot += np.asarray(eval_fn(group.states.ema, g, a, jax.random.key(1)))
+        tot += np.asarray(eval_fn(group.states.ema, g, a, jax.random.key(1), *([tea.params] if tea else [])))
         hits += np.asarray(hops_fn(group.states.ema, g, a, jax.random.key(2)))
     v, h = tot / len(batches.val), hits / len(batches.val)
     for i, log in enumerate(group.logs):
@@ -484,14 +543,17 @@ def evaluate_and_checkpoint(plan: Plan, group: Group, batches: Batches, meter: M
 def step_loop(plan: Plan, group: Group, batches: Batches, bar) -> None:
     """Takes the steps ``group.start`` to ``group.end``, each followed by
     ``evaluate_and_checkpoint``. Returns nothing; the group holds the state reached."""
-    step_fn, put, meter = make_train_step(plan.mc, plan.tc), batches.put, Meter()
+    tea = plan.teacher
+    step_fn = make_train_step(plan.mc, plan.tc, tea.mc) if tea else make_train_step(plan.mc, plan.tc)
+    put, meter, extra = batches.put, Meter(), ([tea.params] if tea else [])
     from dare_jax.core.stop import check_stop
 
     for step in range(group.start, group.end):
         check_stop()
         packs, actions = next(batches.feed)
         group.capacity = int(packs["feats"].shape[-2])
-        group.states, metrics = step_fn(group.states, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions))
+        group.states, metrics = step_fn(group.states, FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions),
+                                        *extra)
         meter.acc.append(metrics)
         evaluate_and_checkpoint(plan, group, batches, meter, step + 1, bar)
         bar.update(1)
@@ -552,12 +614,16 @@ def finish(plan: Plan, group: Group, wall: float) -> list[dict]:
 
 def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None = None, resume: bool = False,
           stop_at: int | None = None, overrides: dict | None = None, rollout_maps: str | None = None,
-          progress: bool = True, init: str | None = None) -> list[dict]:
+          progress: bool = True, init: str | None = None, teacher: str | None = None) -> list[dict]:
     """Train R runs that share shapes (one ``train`` is R = 1) on one corpus; returns summaries.
 
     ``init`` (an exported ``.npz`` or a RUN folder, its best checkpoint) starts the weights
     and their EMA from a trained model of the same config (fine-tuning, e.g. on DAgger
     data); the optimiser, schedule and step count start afresh.
+
+    ``teacher`` (an exported .npz or a RUN folder) makes the runs distillations of it
+    (``TrainConfig.teacher_steps`` > 0, see ``dare_jax.train.step``): each starts as the
+    teacher and learns to sample as it does in the model's ``ddim_steps``.
 
     The phases: ``prepare_runs`` (configs, corpus, run folders), ``restore_or_init``
     (states), ``make_batches`` (feed, validation batches), ``step_loop`` (with
@@ -565,7 +631,7 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     ``interruptible`` (Ctrl-C or SIGTERM saves the step reached), then ``finish`` (loss
     plots, summaries)."""
     plan = prepare_runs(config, data, runs, steps=steps, resume=resume, overrides=overrides, init=init,
-                        rollout_maps=rollout_maps)
+                        rollout_maps=rollout_maps, teacher=teacher)
     group = restore_or_init(plan, runs, resume=resume, init=init, stop_at=stop_at)
     batches = make_batches(plan, group)
     group.logs = [RunLog(r.out) for r in runs]

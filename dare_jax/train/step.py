@@ -9,6 +9,13 @@ the step's result does not depend on how many devices share it (tested).
 Runs that share shapes (a sweep over learning rate and seed) train together: every leaf of
 the state carries a leading run axis R and the step is ``vmap``-ed over it, with one batch
 for all runs.
+
+Distillation (``TrainConfig.teacher_steps`` > 0) takes the same steps with another loss: a
+teacher's weights (an argument of the step, shared by all runs) encode the observations,
+its ``teacher_steps``-step DDIM sample from an initial noise is the target, and the model
+(the student) samples from the same noise in its own ``ddim_steps``; the loss is the mean
+squared difference. The encoder is frozen (its updates are zero), so the student is the
+teacher's encoder with a few-step noise model.
 """
 
 from __future__ import annotations
@@ -45,10 +52,20 @@ def lr_shape(tc: TrainConfig):
 def make_tx(tc: TrainConfig) -> optax.GradientTransformation:
     """AdamW (the paper: betas 0.9/0.95, weight decay 1e-3) on a unit-peak schedule; the peak
     learning rate multiplies the resulting update (AdamW's decoupled decay scales with the
-    learning rate the same way), so it can differ per run inside one vmapped step."""
+    learning rate the same way), so it can differ per run inside one vmapped step. When
+    distilling, the encoder's updates are zero (no decay either)."""
     parts = [optax.clip_by_global_norm(tc.grad_clip)] if tc.grad_clip > 0 else []
     parts.append(optax.adamw(lr_shape(tc), b1=tc.b1, b2=tc.b2, weight_decay=tc.weight_decay))
-    return optax.chain(*parts)
+    tx = optax.chain(*parts)
+    if tc.teacher_steps > 0:
+        return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, frozen_encoder_labels)
+    return tx
+
+
+def frozen_encoder_labels(params: dict) -> dict:
+    """``multi_transform`` labels: "frozen" for every encoder leaf, "train" for the rest."""
+    return {part: jax.tree_util.tree_map(lambda _, f=(part == "encoder"): "frozen" if f else "train", sub)
+            for part, sub in params.items()}
 
 
 def ema_decay(step, power: float, max_decay: float):
@@ -92,15 +109,66 @@ def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: b
     return losses.mean()
 
 
-def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs: FlatGraph, actions):
+def sample_with(mc: ModelConfig, params, cond, x_init, steps: int, clip: bool = True):
+    """The model's DDIM sample [b, Tp, A] in ``steps`` steps from the initial noise ``x_init``
+    for conditions ``cond [b, To, d]`` (``clip=False``: x0 predictions unclipped, so a loss
+    on the sample keeps its gradient where the prediction overshoots [-1, 1])."""
+    model = DarePolicy(mc)
+    ac = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
+    b = x_init.shape[0]
+
+    def eps_fn(x, t):
+        out = model.apply({"params": params}, x, jnp.full((b,), t, jnp.int32), cond, method=DarePolicy.predict_noise)
+        return as_epsilon(out, x, t, ac, mc.prediction, clip)
+
+    return ddim_sample(eps_fn, jax.random.key(0), x_init.shape, mc.diffusion_steps, steps, clip, x_init=x_init)
+
+
+def distill_loss(mc: ModelConfig, tmc: ModelConfig, tc: TrainConfig, params, teacher, pack: FlatGraph,
+                 sample_keys) -> jax.Array:
+    """Loss of each sample of one pack [b] (``sample_keys [b]``): the squared difference of
+    the student's ``mc.ddim_steps``-step sample and the teacher's (``tmc``, ``teacher``)
+    ``tc.teacher_steps``-step one, both from the sample's initial noise: a standard normal
+    draw scaled by a temperature uniform in [``tc.distill_temperature``, 1]."""
+    b = sample_keys.shape[0]
+    feats = DarePolicy(tmc).apply({"params": teacher}, pack, method=DarePolicy.encode)
+    cond = jax.lax.stop_gradient(feats.reshape(b, tmc.obs_horizon, -1))
+
+    def noise(key):
+        k_z, k_s = jax.random.split(key)
+        temp = jax.random.uniform(k_s, (), minval=tc.distill_temperature, maxval=1.0)
+        return temp * jax.random.normal(k_z, (mc.pred_horizon, mc.action_dim), jnp.float32)
+
+    z = jax.vmap(noise)(sample_keys)
+    target = jax.lax.stop_gradient(sample_with(tmc, teacher, cond, z, tc.teacher_steps))
+    pred = sample_with(mc, params, cond, z, mc.ddim_steps, clip=False)
+    return jnp.mean((pred - target) ** 2, axis=(1, 2))
+
+
+def batch_distill_loss(mc: ModelConfig, tmc: ModelConfig, tc: TrainConfig, params, teacher, packs: FlatGraph, key):
+    """Mean distillation loss over D packs [D, ...] (per-sample keys as ``batch_loss``)."""
+    d, b = packs.robot.shape[0], packs.robot.shape[1] // mc.obs_horizon
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(d * b)).reshape(d, b)
+    losses = vmap_leading(lambda g, k: distill_loss(mc, tmc, tc, params, teacher, g, k), (0, 0))(packs, keys)
+    return losses.mean()
+
+
+def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs: FlatGraph, actions,
+                      teacher=None, tmc: ModelConfig | None = None):
     key = jax.random.fold_in(state.key, state.step)
     dtype = jnp.dtype(tc.compute_dtype)
-    loss, grads = jax.value_and_grad(lambda p: batch_loss(mc, p, packs, actions, key, True, dtype))(state.params)
+    if tmc is None:
+        loss_fn = lambda p: batch_loss(mc, p, packs, actions, key, True, dtype)  # noqa: E731
+    else:
+        loss_fn = lambda p: batch_distill_loss(mc, tmc, tc, p, teacher, packs, key)  # noqa: E731
+    loss, grads = jax.value_and_grad(loss_fn)(state.params)
     updates, opt_state = make_tx(tc).update(grads, state.opt_state, state.params)
     updates = jax.tree_util.tree_map(lambda u: u * state.lr, updates)
     params = optax.apply_updates(state.params, updates)
     decay = ema_decay(state.step, tc.ema_power, tc.ema_max)
     ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, state.ema, params)
+    if tmc is not None:  # the frozen encoder's average is itself (exactly, not up to rounding)
+        ema = {**ema, "encoder": params["encoder"]}
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
                "lr": state.lr * lr_shape(tc)(state.step)}
     return state.replace(step=state.step + 1, params=params, ema=ema, opt_state=opt_state), metrics
@@ -125,19 +193,35 @@ def vmap_leading(fn, in_axes):
 
 
 @functools.lru_cache(maxsize=None)
-def make_train_step(mc: ModelConfig, tc: TrainConfig):
-    """jit(vmap over runs) of one update: (state[R], packs[D], actions[D, b]) -> (state, metrics[R])."""
-    fn = functools.partial(train_step_single, mc, tc)
-    return jax.jit(vmap_leading(fn, (0, None, None)), donate_argnums=(0,))
+def make_train_step(mc: ModelConfig, tc: TrainConfig, tmc: ModelConfig | None = None):
+    """jit(vmap over runs) of one update: (state[R], packs[D], actions[D, b]) -> (state, metrics[R]);
+    with a teacher's config ``tmc`` (distillation) the teacher's params follow: (state, packs,
+    actions, teacher)."""
+    if tmc is None:
+        return jax.jit(vmap_leading(functools.partial(train_step_single, mc, tc), (0, None, None)),
+                       donate_argnums=(0,))
+
+    def fn(state, packs, actions, teacher):
+        return train_step_single(mc, tc, state, packs, actions, teacher, tmc)
+
+    return jax.jit(vmap_leading(fn, (0, None, None, None)), donate_argnums=(0,))
 
 
 @functools.lru_cache(maxsize=None)
-def make_eval_loss(mc: ModelConfig):
-    """jit(vmap over runs) of the validation loss with given params (no dropout, fixed key)."""
-    def fn(params, packs, actions, key):
-        return batch_loss(mc, params, packs, actions, key, train=False)
+def make_eval_loss(mc: ModelConfig, tc: TrainConfig | None = None, tmc: ModelConfig | None = None):
+    """jit(vmap over runs) of the validation loss with given params (no dropout, fixed key):
+    (params[R], packs, actions, key) -> [R]; with a teacher (``tc``, ``tmc``), the
+    distillation loss, and the teacher's params follow the key."""
+    if tmc is None:
+        def fn(params, packs, actions, key):
+            return batch_loss(mc, params, packs, actions, key, train=False)
 
-    return jax.jit(vmap_leading(fn, (0, None, None, None)))
+        return jax.jit(vmap_leading(fn, (0, None, None, None)))
+
+    def dfn(params, packs, actions, key, teacher):
+        return batch_distill_loss(mc, tmc, tc, params, teacher, packs, key)
+
+    return jax.jit(vmap_leading(dfn, (0, None, None, None, None)))
 
 
 def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):

@@ -1,0 +1,119 @@
+"""Distillation: a few-step student of a weights file, trained by the training loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dare_jax.core.errors import DareError
+from dare_jax.core.model_config import preset
+from dare_jax.train.loop import RunSpec, train
+from tests.helpers import TINY
+
+FAST = {"val_every": 3, "ckpt_every": 3, "log_every": 1, "rollout_every": 0, "val_batches": 1, "batch_size": 4,
+        "ddim_steps": 1, "teacher_steps": 5}
+STEPS = 6
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory):
+    """The test preset's initial weights as an exported file (epsilon prediction, 5 DDIM steps)."""
+    from dare_jax.model.export import export_params
+    from dare_jax.train.loop import new_states
+
+    mc, tc = preset("test")
+    params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [3], [1e-3]).ema)
+    return export_params(params, mc, TINY, tmp_path_factory.mktemp("teacher") / "teacher.npz")
+
+
+def test_the_loss_is_zero_for_a_student_that_samples_as_its_teacher(teacher):
+    """The targets and the student's sample come from the same noise and condition: a
+    student equal to the teacher, in the teacher's steps, has loss 0; another has not."""
+    from dare_jax.model.policy import fresh_params
+    from dare_jax.train.loop import _sample_graph
+    from dare_jax.train.step import distill_loss
+    from dare_jax.train.weights import load_weights
+
+    tmc, tparams, _ = load_weights(teacher, TINY)
+    tmc = dataclasses.replace(tmc, prediction="sample")  # no clipping happens at these small outputs
+    _, tc = preset("test")
+    tc = dataclasses.replace(tc, teacher_steps=tmc.ddim_steps)
+    g = _sample_graph(tmc, TINY, 32)
+    keys = jax.random.split(jax.random.key(0), g.n_graphs // tmc.obs_horizon)
+    same = distill_loss(tmc, tmc, tc, tparams, tparams, g, keys)
+    assert float(jnp.max(same)) < 1e-10
+    other = fresh_params(tmc, TINY, seed=9)
+    assert float(jnp.min(distill_loss(tmc, tmc, tc, other, tparams, g, keys))) > 1e-4
+
+
+def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_corpus, teacher, tmp_path):
+    from dare_jax.model.planner import load_dare
+    from dare_jax.onboard.planner import OnboardPlanner
+    from dare_jax.train.weights import load_run_params, load_weights
+
+    _, tparams, _ = load_weights(teacher, TINY)
+    full = tmp_path / "full"
+    res = train("test", [tiny_corpus], [RunSpec(full, 0, 1e-3)], steps=STEPS, overrides=FAST, progress=False,
+                teacher=str(teacher))
+    assert res[0]["step"] == STEPS
+    cfg = json.loads((full / "config.json").read_text())
+    assert cfg["teacher"]["path"] == str(teacher) and cfg["model"]["ddim_steps"] == 1
+    assert cfg["model"]["prediction"] == "sample" and cfg["train"]["teacher_steps"] == 5
+    mc, student, _ = load_run_params(full, TINY)
+    assert mc.ddim_steps == 1
+    for a, b in zip(_leaves(tparams["encoder"]), _leaves(student["encoder"])):
+        np.testing.assert_array_equal(a, b)  # frozen: no update, no weight decay
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(tparams["noise"]), _leaves(student["noise"])))
+    recs = [json.loads(x) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in recs if r["kind"] == "train")
+    assert any(r["kind"] == "val" for r in recs)
+
+    # stopped at step 3 and resumed: the same state as the uninterrupted run
+    part = tmp_path / "part"
+    train("test", [tiny_corpus], [RunSpec(part, 0, 1e-3)], steps=STEPS, stop_at=3, overrides=FAST, progress=False,
+          teacher=str(teacher))
+    train("test", [tiny_corpus], [RunSpec(part, 0, 1e-3)], steps=STEPS, resume=True, overrides=FAST, progress=False,
+          teacher=str(teacher))
+    for a, b in zip(_leaves(load_run_params(full, TINY, which="latest")[1]),
+                    _leaves(load_run_params(part, TINY, which="latest")[1])):
+        np.testing.assert_array_equal(a, b)
+
+    # a changed teacher file is refused on resume, and so is a teacher with --init
+    changed = tmp_path / "changed.npz"
+    changed.write_bytes(teacher.read_bytes() + b"\0")
+    with pytest.raises(DareError):
+        train("test", [tiny_corpus], [RunSpec(part, 0, 1e-3)], steps=STEPS, resume=True, overrides=FAST,
+              progress=False, teacher=str(changed))
+    with pytest.raises(DareError, match="leave out --init"):
+        train("test", [tiny_corpus], [RunSpec(tmp_path / "x", 0, 1e-3)], steps=STEPS, overrides=FAST,
+              progress=False, teacher=str(teacher), init=str(teacher))
+    with pytest.raises(DareError, match="needs a teacher"):
+        train("test", [tiny_corpus], [RunSpec(tmp_path / "y", 0, 1e-3)], steps=STEPS, overrides=FAST,
+              progress=False)
+
+    # exported, the student is a one-step DARE file for the JAX and the NumPy planners
+    out = tmp_path / "student.npz"
+    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(out), "--votes", "3"],
+                   check=True, capture_output=True)
+    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 steps")
+    planner = OnboardPlanner.from_file(out, seed=0)
+    assert planner.policy.ddim_steps == 1 and planner.votes == 3
+
+
+def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(tmp_path / "none.npz"), "--data",
+                        str(tiny_corpus), "--out", str(tmp_path / "s"), "--config", "test"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "none.npz" in r.stderr and len(r.stderr.strip().splitlines()) == 1
