@@ -311,6 +311,14 @@ class NoiseModel:
                 "fc1_b": fc1_b.reshape(nb, 1, c),
                 "fc2": np.ascontiguousarray(lp["fc2"]["kernel"].reshape(nb, c, d)),
                 "fc2_b": lp["fc2"]["bias"]})
+        # the cross-attention weights of all layers stacked [L, ...]: one fold for every layer
+        stack = lambda f: np.ascontiguousarray(np.stack([f(lp) for lp in self.layers]))  # noqa: E731
+        self.cross = {"q": stack(lambda lp: lp["cq"]["kernel"].reshape(d, self.heads, -1)),
+                      "q_b": stack(lambda lp: lp["cq"]["bias"].reshape(self.heads, -1)),
+                      "k": stack(lambda lp: lp["ck"]["kernel"]), "k_b": stack(lambda lp: lp["ck"]["bias"]),
+                      "v": stack(lambda lp: lp["cv"]["kernel"]), "v_b": stack(lambda lp: lp["cv"]["bias"]),
+                      "o": stack(lambda lp: lp["co"]["kernel"].reshape(self.heads, -1, d)),
+                      "o_b": stack(lambda lp: lp["co"]["bias"])}
         self._step_cache: dict[tuple, tuple] = {}
 
     # memory tokens: mlp(token + cond_pos), token 0 = sinusoid(t), tokens 1.. = obs embeddings
@@ -319,19 +327,21 @@ class NoiseModel:
         ct = tokens + p["cond_pos_emb"][0, slots]
         return dense(mish(dense(ct, p["cond_fc1"])), p["cond_fc2"])
 
-    def _fold(self, lp, mem: np.ndarray):
-        """Cross-attention of the action tokens over memory tokens ``mem [S, d]`` folded to
-        ``scores = normalize(h) @ a + c`` (a [d, H, S], c [H, S]) and ``out = p @ b`` (b [H, S, d])."""
-        d, nh = self.d, self.heads
-        dh = d // nh
+    def _fold(self, mem: np.ndarray):
+        """Cross-attention of the action tokens over memory tokens ``mem [S, d]`` folded, for
+        every layer at once, to ``scores = normalize(h) @ a + c`` (a [L, d, H, S], c [L, H, S])
+        and ``out = p @ b`` (b [L, H, S, d])."""
+        x = self.cross
+        nl, _, nh, dh = x["q"].shape
         s = mem.shape[0]
-        k = dense(mem, lp["ck"]).reshape(s, nh, dh)
-        v = dense(mem, lp["cv"]).reshape(s, nh, dh)
+        k = (mem @ x["k"] + x["k_b"][:, None]).reshape(nl, s, nh, dh)
+        v = (mem @ x["v"] + x["v_b"][:, None]).reshape(nl, s, nh, dh)
         scale = F32(1.0 / math.sqrt(dh))
-        a = np.einsum("ihd,shd->ihs", lp["cq"]["kernel"].reshape(d, nh, dh), k) * scale
-        c = np.einsum("hd,shd->hs", lp["cq"]["bias"].reshape(nh, dh), k) * scale
+        kt = k.transpose(0, 2, 3, 1)  # [L, H, dh, S]
+        a = (x["q"].transpose(0, 2, 1, 3) @ kt).transpose(0, 2, 1, 3) * scale  # [L, d, H, S]
+        c = (x["q_b"][:, :, None, :] @ kt)[:, :, 0] * scale  # [L, H, S]
         # the output bias, split over the heads' softmax weights (each head's sum to 1)
-        b = np.einsum("shd,hde->hse", v, lp["co"]["kernel"].reshape(nh, dh, d)) + lp["co"]["bias"] / F32(nh)
+        b = v.transpose(0, 2, 1, 3) @ x["o"] + (x["o_b"] / F32(nh))[:, None, None, :]  # [L, H, S, d]
         return a, c, b
 
     def step_tables(self, ts) -> tuple:
@@ -345,10 +355,8 @@ class NoiseModel:
             c = np.zeros((len(key), nl, nh, s), F32)
             b = np.zeros((len(key), nl, nh, s, d), F32)
             mem0 = self._memory(sinusoidal(np.array(key), d), slice(0, 1))  # [nt, d]
-            for li, lp in enumerate(self.layers):
-                for ti in range(len(key)):
-                    a0, c0, b0 = self._fold(lp, mem0[ti:ti + 1])
-                    a[ti, li, ..., :1], c[ti, li, :, :1], b[ti, li, :, :1] = a0, c0, b0
+            for ti in range(len(key)):
+                a[ti, ..., :1], c[ti, ..., :1], b[ti, :, :, :1] = self._fold(mem0[ti:ti + 1])
             self._step_cache[key] = (key, a, c, b)
         return self._step_cache[key]
 
@@ -358,9 +366,7 @@ class NoiseModel:
         key, a, c, b = self.step_tables(ts)
         to = cond.shape[0]
         mem = self._memory(dense(np.asarray(cond, F32), self.p["cond_obs_emb"]), slice(1, 1 + to))
-        for li, lp in enumerate(self.layers):
-            a1, c1, b1 = self._fold(lp, mem)
-            a[:, li, ..., 1:], c[:, li, :, 1:], b[:, li, :, 1:] = a1, c1, b1
+        a[..., 1:], c[..., 1:], b[:, :, :, 1:] = self._fold(mem)
         d, nl = self.d, len(self.layers)
         hs = c.shape[-1] * c.shape[-2]
         cm = c[:, :, None] + self.mem_bias[None, None, :, None, :]  # [nt, L, T, H, S]: + memory mask
