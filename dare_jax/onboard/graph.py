@@ -146,12 +146,11 @@ def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Seg
 def free_runs(free: np.ndarray):
     """Maximal horizontal runs of free cells: (row, first col, last col), row-major."""
     h, w = free.shape
-    pad = np.zeros((h, w + 2), np.int8)
+    pad = np.zeros((h, w + 2), bool)
     pad[:, 1:-1] = free
-    d = np.diff(pad, axis=1)
-    rows, c0 = np.nonzero(d == 1)
-    _, c1 = np.nonzero(d == -1)
-    return rows, c0, c1 - 1
+    # run starts and ends as flat indices into the [h, w + 1] steps between padded columns
+    rows, c0 = np.divmod(np.flatnonzero(pad[:, 1:] > pad[:, :-1]), w + 1)
+    return rows, c0, np.flatnonzero(pad[:, :-1] > pad[:, 1:]) % (w + 1) - 1
 
 
 def run_labels(rows: np.ndarray, c0: np.ndarray, c1: np.ndarray, w: int) -> np.ndarray:
@@ -273,14 +272,17 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     edge = has & (los[:n] | los[nbr, (kk - 1) - np.arange(kk)[None, :]])
 
     # frontiers, down-sampled per voxel aligned to the anchor
-    unknown = np.zeros((h + 2, w + 2), np.int8)
-    unknown[1:-1, 1:-1] = belief == UNKNOWN
-    cnt = np.zeros((h, w), np.int8)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            if dx != 1 or dy != 1:
-                cnt += unknown[dy:dy + h, dx:dx + w]
-    fy, fx = np.nonzero(free & (cnt >= 2) & (cnt <= 7))
+    unknown = np.zeros((h + 2, w + 2), np.uint8)
+    np.equal(belief, UNKNOWN, out=unknown[1:-1, 1:-1].view(bool))
+    row3 = unknown[:, :-2] + unknown[:, 1:-1]  # 3 x 3 box sums, separably
+    row3 += unknown[:, 2:]
+    cnt = row3[:-2] + row3[1:-1]
+    cnt += row3[2:]
+    cnt -= unknown[1:-1, 1:-1]  # the 8 neighbours' unknown count
+    cnt -= 2
+    is_frontier = cnt <= 5  # 2..7 (uint8: below 2 wraps to the top)
+    is_frontier &= free
+    fy, fx = np.divmod(np.flatnonzero(is_frontier), w)
     v = s.voxel_cells
     vx, ix = np.divmod(fx - ax, v)
     vy, iy = np.divmod(fy - ay, v)
