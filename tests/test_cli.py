@@ -98,7 +98,7 @@ def test_unknown_command_and_planner(capsys, tmp_path):
 EXPECTED_COMMANDS = {
     "maps generate", "maps info",
     "bench env", "bench planners", "bench expert", "bench rl", "bench onboard", "bench train", "bench infer",
-    "demos", "demos info", "train", "sweep", "export", "train-rl", "export-rl", "evaluate", "demo",
+    "demos", "demos info", "train", "distill", "sweep", "export", "train-rl", "export-rl", "evaluate", "demo",
     "export-onboard", "onboard replay",
 }
 
@@ -110,8 +110,8 @@ def test_command_table_is_the_help(capsys):
     assert sorted(c.words for c in COMMANDS) == sorted(EXPECTED_COMMANDS)
     rc, out, _ = run(capsys, "--help")
     assert rc == 0
-    assert out.splitlines()[0] == ("usage: dare-jax {bench,maps,onboard,demo,demos,evaluate,export,export-onboard,"
-                                   "export-rl,sweep,train,train-rl} ...")
+    assert out.splitlines()[0] == ("usage: dare-jax {bench,maps,onboard,demo,demos,distill,evaluate,export,"
+                                   "export-onboard,export-rl,sweep,train,train-rl} ...")
     assert out.splitlines()[1] == "       dare-jax --version"
     listed = {line[:19].strip(): line[19:] for line in out.splitlines()[3:]}
     assert set(listed) == EXPECTED_COMMANDS

@@ -109,6 +109,10 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
     assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 steps")
     planner = OnboardPlanner.from_file(out, seed=0)
     assert planner.policy.ddim_steps == 1 and planner.votes == 3
+    card = out.with_suffix(".md").read_text()
+    assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 steps" in card
+    assert (f"dare-jax distill {teacher} --ddim-steps 1 --teacher-steps 5 --data {tiny_corpus} --out {full} "
+            f"--config test --seed 0 --steps {STEPS}") in card
 
 
 def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path):

@@ -97,14 +97,33 @@ def one_thread() -> None:
 
 def onboard(weights: str | None = None, config: str = "paper",
             map_spec: Annotated[str | None, tyro.conf.arg(name="map")] = None,
-            ddim_steps: int = 10, calls: int = 10, seed: int = 0,
+            ddim_steps: int | None = None, teacher: str | None = None, teacher_steps: int = 10,
+            votes: int | None = None, calls: int = 10, seed: int = 0,
             json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """The NumPy onboard planner: ms per plan() call (graph update, encoder, sampler), one thread.
 
-    Sets OMP/OpenBLAS/MKL threads to 1 before NumPy loads its BLAS (run it in a fresh process)."""
+    Times the planner of ``--weights`` (fresh ``--config`` weights when unset, sampling in
+    one DDIM step as a distilled student does) and its 10-step teacher on the same frames:
+    ``--teacher FILE``, or the same weights at ``--teacher-steps``. The JSON holds both, the
+    speed-up and the preset's target (paper 20 ms, cpu 4 ms). Sets OMP/OpenBLAS/MKL threads
+    to 1 before NumPy loads its BLAS (run it in a fresh process).
+
+    Args:
+        weights: the planner's weights (unset: fresh weights of ``--config``).
+        config: the model size of fresh weights.
+        map_spec: the map the frames come from (unset: the authors' map 1, else a generated one).
+        ddim_steps: the planner's DDIM steps (unset: the file's; 1 for fresh weights).
+        teacher: the teacher's weights (unset: ``--weights`` at ``--teacher-steps``).
+        teacher_steps: the DDIM steps of the teacher when it is ``--weights``'s model.
+        votes: samples per plan for both (unset: each file's).
+        calls: timed frames.
+        seed: seed of the weights and the sampling.
+        json_out: one line of JSON.
+    """
     from dare_jax.evaluation.onboard_bench import bench_onboard as run
 
-    res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed)
+    res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed,
+              teacher=teacher, teacher_steps=teacher_steps, votes=votes)
     res["threads"] = {v: os.environ.get(v) for v in THREAD_VARIABLES}
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 

@@ -70,7 +70,7 @@ RANGES: dict[str, Range] = {
     "steps": COUNT, "stop_at": COUNT, "rollout_every": OFFSET, "lr": Range(0.0, 10.0, open_lo=True),
     "takeover_max": Range(1, MAX_STEPS),
     # the DARE sampler
-    "ddim_steps": Range(1, 1000), "votes": Range(1, 1000), "temperature": Range(0.0, 100.0),
+    "ddim_steps": Range(1, 1000), "teacher_steps": Range(1, 1000), "votes": Range(1, 1000), "temperature": Range(0.0, 100.0),
     "hot_after": Range(0, INT32_MAX),
 }
 

@@ -1,9 +1,12 @@
-"""``bench_onboard``: milliseconds per ``OnboardPlanner.plan`` call (graph, encoder, sampler).
+"""``bench_onboard``: milliseconds per ``OnboardPlanner.plan`` call (graph, encoder, sampler)
+of a planner and of its 10-step teacher, on the same frames.
 
 The grids come from the JAX simulator (``dare_jax.env``) on a real-size map: the robot
 first follows the guidepost (greedy nearest-utility route) for ``warm_steps`` hops, then
 each timed call plans on the next frame (one hop further along the route), so every call
 sees a new mid-episode graph and uses the cached belief feature of the previous frame.
+Both planners plan on every frame (the teacher first), so the ratio of their times is
+measured under the same conditions; it is the figure that travels between CPUs.
 Run with ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1`` for one core (the
 variables must be set before NumPy starts; the function reports them). JAX is imported
 only here (for the simulator, and to initialise weights when none are given); the
@@ -52,10 +55,35 @@ def guidepost_hop(graph) -> int | None:
     return node
 
 
+# ms a call the onboard planner should stay under, one thread, per preset (the paper's
+# planner takes 1.29 s a step on the robot's CPU)
+TARGET_MS = {"paper": 20.0, "cpu": 4.0}
+
+
+def _preset_of(mc) -> str | None:
+    from dare_jax.core.model_config import PRESETS
+
+    arch = lambda m: {k: v for k, v in m.to_dict().items() if k not in ("ddim_steps", "prediction", "dropout")}  # noqa: E731
+    return next((name for name, (pm, _) in PRESETS.items() if arch(pm) == arch(mc)), None)
+
+
+def _summary(rows: list[dict]) -> dict:
+    keys = ("graph", "encoder", "sampler", "total")
+    return {"ms_per_call": {k: round(statistics.median(r[k] for r in rows), 2) for k in keys},
+            "ms_per_call_mean": {k: round(statistics.fmean(r[k] for r in rows), 2) for k in keys},
+            "max_total_ms": round(max(r["total"] for r in rows), 2),
+            "cpu_ms_per_call": round(statistics.median(r["cpu"] for r in rows), 2)}
+
+
 def bench_onboard(weights: str | None = None, config: str = "paper", map: str | None = None,
-                  ddim_steps: int = 10, warm_steps: int = 40, calls: int = 10, seed: int = 0) -> dict:
+                  ddim_steps: int | None = None, warm_steps: int = 40, calls: int = 10, seed: int = 0,
+                  teacher: str | None = None, teacher_steps: int = 10, votes: int | None = None) -> dict:
     """ms per ``plan()`` call split into graph update, encoder and sampler (medians over
-    ``calls`` consecutive frames), at ``config`` size (fresh weights unless ``weights``)."""
+    ``calls`` consecutive frames) of the planner of ``weights`` (fresh weights of ``config``
+    size when None; ``ddim_steps`` None: the file's steps, 1 for fresh weights) and of its
+    teacher on the same frames: ``teacher``'s file at its own steps, or (None) the same
+    weights at ``teacher_steps``, which times a teacher of the same size. ``votes`` None:
+    the file's."""
     import functools
 
     import jax
@@ -75,9 +103,12 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(weights) if weights else _fresh_weights(config, cfg, Path(tmp) / "w.npz", seed)
         t = time.perf_counter()
-        planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps, seed=seed)
+        planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps or (None if weights else 1), seed=seed,
+                                           votes=votes)
         load_s = time.perf_counter() - t
         n_params = int(sum(a.size for a in read_weights(path)[0].values()))
+        slow = OnboardPlanner.from_file(teacher, seed=seed, votes=votes) if teacher else \
+            OnboardPlanner.from_file(path, ddim_steps=teacher_steps, seed=seed, votes=votes)
     reset = jax.jit(functools.partial(E.reset, cfg=cfg))
     step = jax.jit(functools.partial(E.step, cfg=cfg))
     state = reset(jax.random.key(seed), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
@@ -85,17 +116,19 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     origin = -np.asarray(start[0], np.float64) * res
     k = cfg.node_cells
     sx, sy = (int(v) for v in start[0])
-    rows, hops = [], 0
+    rows, slow_rows, hops = [], [], 0
 
     def call(keep: bool):
         cell = np.asarray(state.graph.cells)[int(state.node)]
         grid = to_grid(state.belief)
-        c0 = time.process_time()
-        planner.plan(grid, res, origin, origin + (cell + 0.5) * res)
-        cpu = 1e3 * (time.process_time() - c0)
-        g = planner.last["graph"]
-        if keep:
-            rows.append(dict(planner.last["timings_ms"], cpu=cpu, nodes=g.n, frontiers=g.n_frontiers))
+        pose = origin + (cell + 0.5) * res
+        for p, out in ((slow, slow_rows), (planner, rows)):
+            c0 = time.process_time()
+            p.plan(grid, res, origin, pose)
+            cpu = 1e3 * (time.process_time() - c0)
+            g = p.last["graph"]
+            if keep:
+                out.append(dict(p.last["timings_ms"], cpu=cpu, nodes=g.n, frontiers=g.n_frontiers))
         return g
 
     for i in range(warm_steps + calls):
@@ -109,20 +142,24 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     if not rows:  # the route ended before warm_steps: time the last frame again
         for _ in range(calls):
             call(True)
-    med = {key: round(statistics.median(r[key] for r in rows), 2) for key in ("graph", "encoder", "sampler", "total")}
-    mean = {key: round(statistics.fmean(r[key] for r in rows), 2) for key in ("graph", "encoder", "sampler", "total")}
+    mine, theirs = _summary(rows), _summary(slow_rows)
+    size = _preset_of(planner.mc)
+    target = TARGET_MS.get(size)
+    total = mine["ms_per_call"]["total"]
     return {
-        "bench": "onboard", "config": config if not weights else "from weights", "weights": str(weights or "fresh"),
-        "params": n_params,
-        "ddim_steps": planner.policy.ddim_steps, "map": names[0], "grid": list(free[0].shape),
+        "bench": "onboard", "config": config if not weights else "from weights", "size": size,
+        "weights": str(weights or "fresh"), "params": n_params,
+        "ddim_steps": planner.policy.ddim_steps, "votes": planner.votes, "map": names[0], "grid": list(free[0].shape),
         "hops_before_timing": hops - len(rows), "calls": len(rows),
         "nodes": int(statistics.median(r["nodes"] for r in rows)),
         "frontiers": int(statistics.median(r["frontiers"] for r in rows)),
-        "ms_per_call": med, "ms_per_call_mean": mean,
-        "max_total_ms": round(max(r["total"] for r in rows), 2),
-        "cpu_ms_per_call": round(statistics.median(r["cpu"] for r in rows), 2),
+        **mine,
+        "teacher": {"weights": str(teacher or weights or "fresh"), "ddim_steps": slow.policy.ddim_steps,
+                    "votes": slow.votes, **theirs},
+        "speedup_vs_teacher": round(theirs["ms_per_call"]["total"] / total, 2) if total > 0 else None,
+        "target_ms": target, "within_target": None if target is None else bool(total <= target),
         "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None,
-        "load_s": round(load_s, 2), "target_ms": 60, "moonshot_ms": 20,
+        "load_s": round(load_s, 2),
         "threads": {v: os.environ.get(v) for v in THREAD_VARS},
         "threads_note": "one core needs OMP/OPENBLAS/MKL_NUM_THREADS=1 set before NumPy starts"
         if any(os.environ.get(v) != "1" for v in THREAD_VARS) else "single-threaded BLAS",

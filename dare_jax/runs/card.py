@@ -38,12 +38,17 @@ def _cpu() -> str:
 
 
 def _changed(cfg: dict) -> str:
-    """The train flags that remake a run's config from its preset (``--steps``, ``--set``)."""
+    """The train flags that remake a run's config from its preset (``--steps``, ``--set``);
+    a distillation's model is its teacher's and its steps are flags of their own."""
     from dare_jax.core.model_config import preset
 
     mc, tc = preset(cfg["preset"])
-    want = {**mc.to_dict(), **tc.to_dict()}
-    have = {**cfg["model"], **cfg["train"]}
+    if cfg.get("teacher"):
+        want = {k: v for k, v in tc.to_dict().items() if k not in ("teacher_steps",)}
+        have = dict(cfg["train"])
+    else:
+        want = {**mc.to_dict(), **tc.to_dict()}
+        have = {**cfg["model"], **cfg["train"]}
     diff = {k: v for k, v in have.items() if k in want and want[k] != v}
     flags = ""
     if "steps" in diff:
@@ -56,6 +61,17 @@ def _changed(cfg: dict) -> str:
     if diff:
         flags += " --set " + " ".join(f"{k}={json.dumps(v) if not isinstance(v, str) else v}" for k, v in diff.items())
     return flags
+
+
+def _train_command(cfg: dict, run) -> str:
+    """The ``train`` (or ``distill``) line that remakes the run."""
+    if cfg.get("teacher"):
+        head = (f"dare-jax distill {cfg['teacher']['path']} --ddim-steps {cfg['model']['ddim_steps']} "
+                f"--teacher-steps {cfg['train']['teacher_steps']}")
+    else:
+        head = "dare-jax train"
+    return (f"{head} --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
+            f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop")
 
 
 def _corpus_meta(meta: dict) -> dict:
@@ -167,8 +183,10 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'}"
         f"{_temperature_note(meta)} |",
         f"| samples seen | {meta['step'] * tc['batch_size']}"
-        f"{' (this run; plus those of the model it started from)' if cfg.get('init') else ''} |",
+        f"{' (this run; plus those of the model it started from)' if cfg.get('init') or cfg.get('teacher') else ''} |",
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
+        *([f"| distilled from | `{cfg['teacher']['path']}` (`dare-jax distill`: its {tc['teacher_steps']}-step DDIM "
+           f"samples from the same noise; its encoder, frozen) |"] if cfg.get("teacher") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"
@@ -185,8 +203,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
                      f"{', ' + _fmt(distance, '.1f') + ' m' if distance is not None else ' (no distance to finish)'} |")
     lines += ["", "## Reproduce", "", "```bash",
               *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
-              f"dare-jax train --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
-              f"{_changed(cfg)}{' --init ' + cfg['init'] if cfg.get('init') else ''}  # add --resume after a stop",
+              _train_command(cfg, run),
               f"dare-jax export {run} --out {weights} --which {meta['which']}"
               f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
               f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
