@@ -45,3 +45,16 @@ def test_bench_rl_times_packed_lattice_and_collection():
     assert [(r["updates"] > 0, r["pack_rows"] > 0) for r in rows] == [(True, True), (True, False), (False, True)]
     for r in rows:
         assert r["env_steps_per_s"] > 0 and r["replay_nodes_per_graph"] > 1
+
+
+@pytest.mark.slow  # the full-size env step compiled, ~40 s
+def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
+    from dare_jax.evaluation.onboard_bench import bench_onboard
+
+    res = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2)
+    assert res["size"] == "cpu" and res["ddim_steps"] == 1 and res["teacher"]["ddim_steps"] == 10
+    for side in (res, res["teacher"]):
+        ms = side["ms_per_call"]
+        assert min(ms.values()) > 0 and ms["total"] >= ms["graph"] + ms["encoder"]
+    assert res["speedup_vs_teacher"] == round(res["teacher"]["ms_per_call"]["total"] / res["ms_per_call"]["total"], 2)
+    assert res["target_ms"] == 4.0 and res["within_target"] == (res["ms_per_call"]["total"] <= 4.0)
