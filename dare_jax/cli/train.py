@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -80,7 +80,7 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
     print(json.dumps(finite_or_none(res[0])))
 
 
-def distill(teacher: tyro.conf.Positional[str], data: list[Path], out: Path, ddim_steps: int = 1,
+def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="TEACHER")]], data: list[Path], out: Path, ddim_steps: int = 1,
             teacher_steps: int | None = None, config: Preset = "cpu", steps: int | None = 2000, seed: int = 0,
             resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
             rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
