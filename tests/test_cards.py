@@ -49,7 +49,7 @@ def test_card_of_a_run_whose_check_finished_no_episode(tmp_path):
     # RunLog writes non-finite numbers as null: no episode finished, no validation split
     run = _run(tmp_path, corpus, [
         {"kind": "train", "step": 2, "loss": None},
-        {"kind": "rollout", "step": 2, "rollout_success": 0.0, "rollout_episodes": 4, "rollout_distance_m": None},
+        {"kind": "rollout", "step": 2, "rollout_success": 0.0, "rollout_episodes": 4.0, "rollout_distance_m": None},
     ])
     meta = {"step": 2, "ema": True, "which": "latest", "votes": 1, "temperature": 1.0, "hot_after": 0,
             "which_note": "the run has no validation loss to rank checkpoints by, so the latest was taken"}

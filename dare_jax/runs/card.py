@@ -199,7 +199,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         r = rolls[-1]
         distance = r.get("rollout_distance_m")  # null when no episode finished
         lines.append(f"| closed-loop check | step {r['step']}: {_fmt(r.get('rollout_success'), '.0%')} of "
-                     f"{_fmt(r.get('rollout_episodes'), 'd')} episodes finished"
+                     f"{_fmt(r.get('rollout_episodes'), '.0f')} episodes finished"
                      f"{', ' + _fmt(distance, '.1f') + ' m' if distance is not None else ' (no distance to finish)'} |")
     lines += ["", "## Reproduce", "", "```bash",
               *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
