@@ -13,15 +13,17 @@ from dare_jax.core.errors import DareError
 
 
 def _weights(value: str) -> Path:
-    """A weight file, or ``dare`` for the shipped DARE weights."""
+    """A weight file, or a shipped DARE file by name: ``dare-onboard`` (the one-step student,
+    the onboard default) or ``dare`` (its 10-step teacher)."""
     path = Path(value)
     if path.is_file():
         return path
-    if value == "dare":
+    if value in ("dare", "dare-onboard"):
         from dare_jax.core.shipped import shipped_weights
 
-        return shipped_weights("dare")
-    raise DareError(f"{value}: no such weight file (give an exported .npz, or 'dare' for the shipped one)")
+        return shipped_weights(value)
+    raise DareError(f"{value}: no such weight file (give an exported .npz, or 'dare-onboard' / 'dare' for a "
+                    f"shipped one)")
 
 
 def export_onboard(weights: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="WEIGHTS")]],
@@ -34,7 +36,8 @@ def export_onboard(weights: tyro.conf.Positional[Annotated[str, tyro.conf.arg(me
     tested ROS adapter. The weights are planned with once before anything is written.
 
     Args:
-        weights: an exported DARE weight file (``export``), or ``dare`` for the shipped one.
+        weights: an exported DARE weight file (``export``), or ``dare-onboard`` (the shipped one-step
+            student) or ``dare`` (its 10-step teacher).
         out: the folder to write (refused when it exists and is not empty, unless --force).
         seed: the sampling seed of the check plan and the example grid's layout.
         force: replace a non-empty OUT.
@@ -45,7 +48,7 @@ def export_onboard(weights: tyro.conf.Positional[Annotated[str, tyro.conf.arg(me
 
 
 def replay(bag: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="BAG")]],
-           out: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="OUT")]], weights: str = "dare",
+           out: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="OUT")]], weights: str = "dare-onboard",
            grid_topic: str | None = None, pose_topic: str | None = None, path_topic: str = "/dare/path",
            seed: int = 0) -> None:
     """Replay a bag through the onboard planner: its OccupancyGrid + pose messages in, a new bag of Paths out.
@@ -57,7 +60,8 @@ def replay(bag: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="BAG"
     Args:
         bag: the ROS 2 bag folder (or ROS 1 .bag) to read.
         out: the ROS 2 bag to write (must not exist).
-        weights: an exported DARE weight file, or ``dare`` for the shipped one.
+        weights: an exported DARE weight file, or ``dare-onboard`` (the shipped one-step student,
+            the default) or ``dare`` (its 10-step teacher).
         grid_topic: the OccupancyGrid topic (unset: the bag's only one).
         pose_topic: the robot pose topic: PoseStamped, PoseWithCovarianceStamped or Odometry
             (unset: the bag's only one).

@@ -4,8 +4,10 @@ They live in the repository's ``data/`` folder, which the package reaches as
 ``dare_jax/shipped`` (a link in the source tree; a wheel holds the files themselves, as
 package data): an editable install and an installed wheel find them the same way.
 
-    dare      data/dare_cpu.npz       the DARE policy (``export``), card data/dare_cpu.md
-    ariadne   data/ariadne_cpu.npz    the ARiADNE baseline (``export-rl``), card data/ariadne_cpu.md
+    dare          data/dare_cpu.npz        the DARE policy (``export``), card data/dare_cpu.md
+    dare-onboard  data/dare_cpu_1step.npz  its one-step student (``distill``), the onboard
+                                           default, card data/dare_cpu_1step.md
+    ariadne       data/ariadne_cpu.npz     the ARiADNE baseline (``export-rl``), card data/ariadne_cpu.md
 """
 
 from __future__ import annotations
@@ -15,11 +17,11 @@ from pathlib import Path
 from dare_jax.core.errors import DareError
 
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "shipped"
-SHIPPED = {"dare": "dare_cpu.npz", "ariadne": "ariadne_cpu.npz"}
+SHIPPED = {"dare": "dare_cpu.npz", "dare-onboard": "dare_cpu_1step.npz", "ariadne": "ariadne_cpu.npz"}
 
 
 def shipped_weights(planner: str) -> Path:
-    """The shipped weight file of a learned planner (``dare`` or ``ariadne``)."""
+    """The shipped weight file of a learned planner (``dare``, ``dare-onboard`` or ``ariadne``)."""
     if planner not in SHIPPED:
         raise DareError(f"no shipped weights for planner {planner!r}; shipped: {', '.join(SHIPPED)}")
     path = SHIPPED_DIR / SHIPPED[planner]
