@@ -28,13 +28,15 @@ def _leaves(tree):
 
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory):
-    """The test preset's initial weights as an exported file (epsilon prediction, 5 DDIM steps)."""
+    """The test preset's initial weights as an exported file (epsilon prediction, 5 DDIM steps,
+    3 votes at temperature 0.5, 1 from a node's 2nd visit)."""
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import new_states
 
     mc, tc = preset("test")
     params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [3], [1e-3]).ema)
-    return export_params(params, mc, TINY, tmp_path_factory.mktemp("teacher") / "teacher.npz")
+    return export_params(params, mc, TINY, tmp_path_factory.mktemp("teacher") / "teacher.npz", votes=3,
+                         temperature=0.5, hot_after=2)
 
 
 def test_the_loss_is_zero_for_a_student_that_samples_as_its_teacher(teacher):
@@ -102,13 +104,18 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
         train("test", [tiny_corpus], [RunSpec(tmp_path / "y", 0, 1e-3)], steps=STEPS, overrides=FAST,
               progress=False)
 
-    # exported, the student is a one-step DARE file for the JAX and the NumPy planners
+    # exported, the student is a one-step DARE file for the JAX and the NumPy planners, with its
+    # teacher's sampler settings unless export is given others
     out = tmp_path / "student.npz"
-    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(out), "--votes", "3"],
+    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(out)],
                    check=True, capture_output=True)
-    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 steps")
+    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 steps, majority of 3")
     planner = OnboardPlanner.from_file(out, seed=0)
-    assert planner.policy.ddim_steps == 1 and planner.votes == 3
+    assert planner.policy.ddim_steps == 1 and (planner.votes, planner.temperature, planner.hot_after) == (3, 0.5, 2)
+    one = tmp_path / "one.npz"
+    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(one), "--votes", "1",
+                    "--no-card"], check=True, capture_output=True)
+    assert OnboardPlanner.from_file(one, seed=0).votes == 1
     card = out.with_suffix(".md").read_text()
     assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 steps" in card
     assert (f"dare-jax distill {teacher} --ddim-steps 1 --teacher-steps 5 --data {tiny_corpus} --out {full} "

@@ -136,6 +136,21 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
     print(json.dumps(finite_or_none(res[0])))
 
 
+def _sampler_defaults(run_config: dict, votes, temperature, hot_after) -> tuple[int, float, int]:
+    """Export's sampler settings: those given, else a distilled run's teacher's (read from the
+    teacher's file when it is still the one the run learned from), else 1, 1 and 0."""
+    from dare_jax.core.weights import read_weights
+    from dare_jax.model.export import checked_sampler
+    from dare_jax.train.loop import file_sha256
+
+    schedule = None
+    tea = run_config.get("teacher") or {}
+    path = Path(tea.get("path", ""))
+    if tea and path.is_file() and file_sha256(path) == tea.get("sha256"):
+        schedule = read_weights(path)[1].get("schedule")
+    return checked_sampler(schedule, votes, temperature, hot_after)
+
+
 def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
     """Run a grid of training runs from a sweep file (runs sharing shapes train under one jit).
 
@@ -159,8 +174,8 @@ def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
 
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
-           which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None, votes: int = 1,
-           temperature: float = 1.0, hot_after: int = 0) -> None:
+           which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None,
+           votes: int | None = None, temperature: float | None = None, hot_after: int | None = None) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
     ``--votes V`` records the planners' default for the file: sample V hop sequences per
@@ -180,9 +195,12 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
             validation episodes, said on stderr), or the latest.
         card: write the model card beside OUT.
         eval_results: an ``evaluate`` results.json whose table goes into the card.
-        votes: the planners' default number of sampled plans per step.
-        temperature: the planners' default scale of DDIM's initial noise.
-        hot_after: the planners' default visit from which a node is sampled at temperature 1.
+        votes: the planners' default number of sampled plans per step (unset: 1, or a
+            distilled run's teacher's).
+        temperature: the planners' default scale of DDIM's initial noise (unset: 1, or the
+            teacher's).
+        hot_after: the planners' default visit from which a node is sampled at temperature 1
+            (unset: 0, or the teacher's).
     """
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import read_run_config
@@ -192,6 +210,7 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     if info.get("which_note"):
         print(f"dare-jax: export --which {which}: {info['which_note']}", file=sys.stderr)
     _, tc, cfg, raw = read_run_config(run)
+    votes, temperature, hot_after = _sampler_defaults(raw, votes, temperature, hot_after)
     meta = {"run": str(run), "step": info["step"], "ema": ema, "which": info["which"],
             **({"which_note": info["which_note"]} if info.get("which_note") else {}),
             "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
