@@ -23,7 +23,7 @@ from dare_jax.deploy.bundle import example_grid, module_closure
 from dare_jax.onboard.planner import OnboardError, OnboardPlanner
 from dare_jax.onboard.ros import RosPlanner, path_message, read_occupancy_grid, yaw_quaternion
 
-WEIGHTS = shipped_weights("dare")
+WEIGHTS = shipped_weights("dare-onboard")  # the onboard default: the one-step student
 
 
 def quaternion(yaw: float, roll: float = 0.0) -> Msg:
@@ -141,7 +141,7 @@ def numpy_only_python(root: Path) -> Path:
 
 def test_export_onboard_bundle_runs_with_numpy_alone(tmp_path, capsys):
     out = tmp_path / "robot" / "dare_onboard"
-    assert main(["export-onboard", "dare", "--out", str(out)]) == 0
+    assert main(["export-onboard", "dare-onboard", "--out", str(out)]) == 0
     capsys.readouterr()
     names = sorted(p.name for p in out.iterdir())
     assert names == ["README.md", "dare_onboard", "example.py", "example_grid.npz", "pyproject.toml", "ros2_node.py"]

@@ -109,7 +109,7 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
     out = tmp_path / "student.npz"
     subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(out)],
                    check=True, capture_output=True)
-    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 steps, majority of 3")
+    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step, majority of 3")
     planner = OnboardPlanner.from_file(out, seed=0)
     assert planner.policy.ddim_steps == 1 and (planner.votes, planner.temperature, planner.hot_after) == (3, 0.5, 2)
     one = tmp_path / "one.npz"
@@ -117,7 +117,7 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
                     "--no-card"], check=True, capture_output=True)
     assert OnboardPlanner.from_file(one, seed=0).votes == 1
     card = out.with_suffix(".md").read_text()
-    assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 steps" in card
+    assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 step," in card
     assert (f"dare-jax distill {teacher} --ddim-steps 1 --teacher-steps 5 --data {tiny_corpus} --out {full} "
             f"--config test --seed 0 --steps {STEPS}") in card
 

@@ -147,12 +147,13 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
         return target, DareState(prev=feat, first=jnp.bool_(False), key=key,
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32), visits=visits), plan
 
+    n_steps = steps if sampler == "ddim" else mc.diffusion_steps
     vote = (f", majority of {votes} samples" if votes > 1 else "") + \
         (f", temperature {temperature:g}" if temperature != 1.0 else "") + \
         (f" (1 from a node's {ordinal(hot_after)} visit)" if hot_after and temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,
                    description=f"DARE diffusion policy ({sampler}, "
-                               f"{steps if sampler == 'ddim' else mc.diffusion_steps} steps{vote})")
+                               f"{n_steps} step{'s' if n_steps != 1 else ''}{vote})")
 
 
 def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,

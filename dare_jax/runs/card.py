@@ -179,7 +179,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"({provenance(info.get('meta', []))}) |",
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
         f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
-        f"| sampler | DDIM, {mc['ddim_steps']} steps"
+        f"| sampler | DDIM, {mc['ddim_steps']} step{'s' if mc['ddim_steps'] != 1 else ''}"
         f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'}"
         f"{_temperature_note(meta)} |",
         f"| samples seen | {meta['step'] * tc['batch_size']}"
