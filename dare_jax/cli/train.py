@@ -62,6 +62,14 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
         set: FIELD=VALUE overrides of model or training config fields.
         init: start from these weights (an exported .npz or a RUN folder).
     """
+    _run_one(config, data, out, seed, lr, batch, rollout_every, parse_overrides(set), steps=steps, resume=resume,
+             stop_at=stop_at, rollout_maps=rollout_maps, init=init)
+
+
+def _run_one(config: str, data: list[Path], out: Path, seed: int, lr: float | None, batch: int | None,
+             rollout_every: int | None, overrides: dict, **kw) -> None:
+    """One training run (``train`` or ``distill``): ``--batch`` and ``--rollout-every`` as
+    config overrides, the preset's peak lr unless ``--lr``; prints its summary."""
     from dare_jax.runs.runtime import maybe_initialize_distributed
     from dare_jax.train.loop import RunSpec
     from dare_jax.train.loop import train as run
@@ -70,17 +78,16 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
     from dare_jax.core.model_config import preset
 
     _, tc = preset(config)
-    overrides = parse_overrides(set)
     if batch is not None:
         overrides["batch_size"] = batch
     if rollout_every is not None:
         overrides["rollout_every"] = rollout_every
-    res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
-              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps, init=init)
+    res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], overrides=overrides, **kw)
     print(json.dumps(finite_or_none(res[0])))
 
 
-def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="TEACHER")]], data: list[Path], out: Path, ddim_steps: int = 1,
+def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="TEACHER")]], data: list[Path],
+            out: Path, ddim_steps: int = 1,
             teacher_steps: int | None = None, config: Preset = "cpu", steps: int | None = 2000, seed: int = 0,
             resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
             rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
@@ -94,8 +101,8 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
     [``distill_temperature``, 1] (``--set distill_temperature=0.5``, the default), so the
     student also follows the teacher at lower sampling temperatures. A training run in
     every other way (``train``): its folder, checkpoints, logs and closed-loop checks;
-    export the student with ``dare-jax export OUT`` (with the teacher's ``--votes``,
-    ``--temperature`` and ``--hot-after``).
+    export the student with ``dare-jax export OUT`` (it takes the teacher's votes,
+    temperature and hot-after unless given others).
 
     Args:
         teacher: the teacher's weights (an exported .npz or a RUN folder).
@@ -114,26 +121,11 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
         rollout_every: steps between closed-loop checks (0: none; default: the preset's).
         set: FIELD=VALUE overrides of training config fields.
     """
-    from dare_jax.runs.runtime import maybe_initialize_distributed
-    from dare_jax.train.loop import RunSpec
-    from dare_jax.train.loop import train as run
-
-    maybe_initialize_distributed()
-    from dare_jax.core.model_config import preset
-    from dare_jax.train.weights import load_weights
-
-    _, tc = preset(config)
-    overrides = parse_overrides(set)
-    if teacher_steps is None:
-        teacher_steps = load_weights(teacher)[0].ddim_steps
-    overrides.update(ddim_steps=ddim_steps, teacher_steps=teacher_steps)
-    if batch is not None:
-        overrides["batch_size"] = batch
-    if rollout_every is not None:
-        overrides["rollout_every"] = rollout_every
-    res = run(config, data, [RunSpec(out, seed, tc.lr if lr is None else lr)], steps=steps, resume=resume,
-              stop_at=stop_at, overrides=overrides, rollout_maps=rollout_maps, teacher=teacher)
-    print(json.dumps(finite_or_none(res[0])))
+    overrides = {**parse_overrides(set), "ddim_steps": ddim_steps}
+    if teacher_steps is not None:  # unset: the teacher's own (the training loop reads it from the teacher)
+        overrides["teacher_steps"] = teacher_steps
+    _run_one(config, data, out, seed, lr, batch, rollout_every, overrides, steps=steps, resume=resume,
+             stop_at=stop_at, rollout_maps=rollout_maps, teacher=teacher)
 
 
 def _sampler_defaults(run_config: dict, votes, temperature, hot_after) -> tuple[int, float, int]:

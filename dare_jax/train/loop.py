@@ -295,13 +295,11 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256((p / CONFIG_FILE if p.is_dir() else p).read_bytes()).hexdigest()[:16]
 
 
-def load_teacher(path: str, cfg: EnvConfig, tc: TrainConfig) -> Teacher:
+def load_teacher(path: str, cfg: EnvConfig) -> Teacher:
     """The teacher of a distillation run (an exported .npz or a RUN folder)."""
     from dare_jax.train.weights import load_weights
 
     tmc, params, _ = load_weights(path, cfg)
-    if tc.teacher_steps > tmc.diffusion_steps:
-        raise DareError(f"teacher_steps {tc.teacher_steps} exceeds the teacher's {tmc.diffusion_steps} diffusion steps")
     return Teacher(str(path), tmc, params)
 
 
@@ -386,18 +384,20 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
     samples, the batch divisible by the devices) and prepares each run's folder, its config
     carrying the corpus fingerprint. With a ``teacher`` (distillation) the model config is
     the teacher's with ``overrides`` applied (the student samples in its ``ddim_steps`` and
-    predicts the clean sample) and ``teacher_steps`` > 0. Returns the Plan."""
+    predicts the clean sample) and ``teacher_steps`` defaults to the teacher's own DDIM
+    steps. Returns the Plan."""
     data = [Path(p) for p in data]
     cfg, manifests = corpus_config(data)
     tea = None
     if teacher is not None:
         if init:
             raise DareError("a distillation run starts from its teacher: leave out --init")
-        tc0 = configs(config, overrides, steps)[1]
-        if tc0.teacher_steps <= 0:
-            raise DareError("distillation needs teacher_steps > 0 (the teacher's DDIM steps)")
-        tea = load_teacher(teacher, cfg, tc0)
-        mc, tc = configs(config, {"prediction": "sample", **(overrides or {})}, steps, model=tea.mc)
+        tea = load_teacher(teacher, cfg)
+        mc, tc = configs(config, {"prediction": "sample", "teacher_steps": tea.mc.ddim_steps, **(overrides or {})},
+                         steps, model=tea.mc)
+        if not 0 < tc.teacher_steps <= tea.mc.diffusion_steps:
+            raise DareError(f"teacher_steps must lie in 1..{tea.mc.diffusion_steps} (the teacher's diffusion "
+                            f"steps), got {tc.teacher_steps}")
         for f in dataclasses.fields(ModelConfig):
             if f.name not in ("ddim_steps", "prediction") and getattr(mc, f.name) != getattr(tea.mc, f.name):
                 raise DareError(f"a student keeps its teacher's model except ddim_steps and prediction: "

@@ -228,18 +228,14 @@ def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
     """Per predicted token float[Tp]: the fraction of samples (D packs [D, ...], actions
     [D, b, Tp, A]) whose DDIM-sampled hop is the expert's."""
     model = DarePolicy(mc)
-    ac = cosine_schedule(mc.diffusion_steps)["alphas_cumprod"]
     radius = (mc.action_dim // 2 - 1) // 2
     d, b = actions.shape[:2]
 
     def one(g, a, k):
         cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
-
-        def eps_fn(x, t):
-            out = model.apply({"params": params}, x, jnp.full((b,), t, jnp.int32), cond, method=DarePolicy.predict_noise)
-            return as_epsilon(out, x, t, ac, mc.prediction)
-
-        x = ddim_sample(eps_fn, k, a.shape, mc.diffusion_steps, mc.ddim_steps)
+        # the initial noise ddim_sample draws from the key k
+        x = sample_with(mc, params, cond, jax.random.normal(jax.random.split(k)[0], a.shape, jnp.float32),
+                        mc.ddim_steps)
         return jnp.mean(decode_hops(x, radius) == decode_hops(a, radius), axis=0)
 
     return vmap_leading(one, (0, 0, 0))(packs, actions, jax.random.split(key, d)).mean(0)
