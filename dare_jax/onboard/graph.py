@@ -70,8 +70,7 @@ class _Segments:
     padded to the longest with (0, 0), the segment's base cell (free wherever it is tested)."""
 
     def __init__(self, segs: list[list[tuple[int, int]]]):
-        self.length = np.array([len(s) for s in segs], np.int64)
-        width = max(1, int(self.length.max(initial=0)))
+        width = max([1, *(len(s) for s in segs)])
         self.dx = np.zeros((len(segs), width), np.int64)
         self.dy = np.zeros((len(segs), width), np.int64)
         for i, seg in enumerate(segs):

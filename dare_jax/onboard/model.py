@@ -290,6 +290,7 @@ class NoiseModel:
         self.head, self.head_b = fold_norm(p["ln_f"], p["head"]["kernel"], p["head"]["bias"])
         self.layers = []
         d = self.d
+        cross = {n: [] for n in ("q", "q_b", "k", "k_b", "v", "v_b", "o", "o_b")}  # per layer, stacked below
         for i in range(mc.noise_layers):
             lp = p[f"layer{i}"]
             sa, ca = lp["self_attn"], lp["cross_attn"]
@@ -300,25 +301,23 @@ class NoiseModel:
             att_scale = F32(1.0 / math.sqrt(d // self.heads))  # folded into the queries
             qkv[0], qkv_b[0] = qkv[0] * att_scale, qkv_b[0] * att_scale
             cq, cq_b = fold_norm(lp["norm2"], ca["query"]["kernel"], ca["query"]["bias"])
+            for n, w in (("q", cq.reshape(d, self.heads, -1)), ("q_b", cq_b.reshape(self.heads, -1)),
+                         ("k", ca["key"]["kernel"]), ("k_b", ca["key"]["bias"]),
+                         ("v", ca["value"]["kernel"]), ("v_b", ca["value"]["bias"]),
+                         ("o", ca["out"]["kernel"].reshape(self.heads, -1, d)), ("o_b", ca["out"]["bias"])):
+                cross[n].append(w)
             nb = _blocks(mc.noise_ffn, d)
             c = mc.noise_ffn // nb
             fc1, fc1_b = fold_norm(lp["norm3"], lp["fc1"]["kernel"], lp["fc1"]["bias"])
             self.layers.append({
                 "qkv": np.ascontiguousarray(np.stack(qkv)), "qkv_b": np.stack(qkv_b)[:, None, :],
-                "out": sa["out"], "cq": {"kernel": cq, "bias": cq_b}, "ck": ca["key"], "cv": ca["value"],
-                "co": ca["out"],
+                "out": sa["out"],
                 "fc1": np.ascontiguousarray(fc1.reshape(d, nb, c).transpose(1, 0, 2)),
                 "fc1_b": fc1_b.reshape(nb, 1, c),
                 "fc2": np.ascontiguousarray(lp["fc2"]["kernel"].reshape(nb, c, d)),
                 "fc2_b": lp["fc2"]["bias"]})
         # the cross-attention weights of all layers stacked [L, ...]: one fold for every layer
-        stack = lambda f: np.ascontiguousarray(np.stack([f(lp) for lp in self.layers]))  # noqa: E731
-        self.cross = {"q": stack(lambda lp: lp["cq"]["kernel"].reshape(d, self.heads, -1)),
-                      "q_b": stack(lambda lp: lp["cq"]["bias"].reshape(self.heads, -1)),
-                      "k": stack(lambda lp: lp["ck"]["kernel"]), "k_b": stack(lambda lp: lp["ck"]["bias"]),
-                      "v": stack(lambda lp: lp["cv"]["kernel"]), "v_b": stack(lambda lp: lp["cv"]["bias"]),
-                      "o": stack(lambda lp: lp["co"]["kernel"].reshape(self.heads, -1, d)),
-                      "o_b": stack(lambda lp: lp["co"]["bias"])}
+        self.cross = {n: np.ascontiguousarray(np.stack(ws)) for n, ws in cross.items()}
         self._step_cache: dict[tuple, tuple] = {}
 
     # memory tokens: mlp(token + cond_pos), token 0 = sinusoid(t), tokens 1.. = obs embeddings
