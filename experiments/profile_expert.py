@@ -73,12 +73,12 @@ def main() -> None:
     cand = prep.valid & (prep.apsp[s.graph.robot] < INF) & ~out
     unc = jnp.full(bits.shape[1], 0xFFFFFFFF, jnp.uint32)
 
-    def cover(k):
-        return X.bitset_cover(k, bits, unc, cand, v, min_gain=2)
+    def covers_of(k):
+        return X.bitset_covers(k, bits, unc, cand, v, min_gain=2)
 
     k_try = jax.random.split(jax.random.PRNGKey(a.seed), tries)
-    covers = timed("set_covers_vmapped", lambda k: jax.vmap(cover)(k), k_try)
-    timed("set_covers_one_by_one", lambda k: jax.lax.map(cover, k), k_try)
+    covers = timed("set_covers_vmapped", covers_of, k_try)
+    timed("set_covers_one_by_one", lambda k: jax.lax.map(lambda k1: covers_of(k1[None])[0], k), k_try)
     robot = s.graph.robot
 
     def tour(chosen, k):

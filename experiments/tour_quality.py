@@ -29,7 +29,7 @@ from dare_jax.core.config import EnvConfig  # noqa: E402
 from dare_jax.env import env as E  # noqa: E402
 from dare_jax.graph.graph import INF  # noqa: E402
 from dare_jax.maps.io import list_maps, load_map  # noqa: E402
-from dare_jax.planners.expert import bitset_cover, node_targets, prepare  # noqa: E402
+from dare_jax.planners.expert import bitset_covers, node_targets, prepare  # noqa: E402
 from dare_jax.planners.tour import ortools_open_tour, solve_open_tour  # noqa: E402
 from dare_jax.maps.sources import dare_maps_dir  # noqa: E402
 
@@ -49,8 +49,7 @@ def instances(maps_dir, first, n_maps, tries, cfg, v=48):
         bits = jnp.where(out[:, None], jnp.uint32(0), bits)
         cand = prep.valid & (prep.apsp[robot] < INF) & ~out
         everything = jnp.full(bits.shape[1], 0xFFFFFFFF, jnp.uint32)
-        ch = jax.vmap(lambda k: bitset_cover(k, bits, everything, cand, v, min_gain=2))(
-            jax.random.split(key, tries))
+        ch = bitset_covers(jax.random.split(key, tries), bits, everything, cand, v, min_gain=2)
         return ch, prep.apsp, robot
 
     for i, f in enumerate(files):

@@ -214,3 +214,62 @@ def test_expert_hop_tie_break_is_the_longest_hop_and_turns_with_the_lattice():
             k = int(pick(jnp.asarray(via[tb["k_inv"][s]], jnp.float32), jnp.int32(tb["slot"][s, robot]),
                          jnp.int32(tb["slot"][s, target])))
             assert k == tb["k"][s, k0], f"goal {goal}, symmetry {s}: hop {off[k]} for {off[tb['k'][s, k0]]}"
+
+
+def test_weighted_index_samples_in_proportion_and_never_a_zero_weight():
+    from dare_jax.planners.expert import weighted_index
+
+    w = np.array([0, 3, 0, 1, 6, 0, 0, 10, 2, 0, 0, 7, 0], np.int32)  # 13 weights: a ragged last row
+    u = jax.random.uniform(jax.random.PRNGKey(3), (200_000,))
+    picks = np.asarray(jax.jit(jax.vmap(lambda x: weighted_index(jnp.asarray(w), x)))(u))
+    freq = np.bincount(picks, minlength=w.shape[0]) / picks.shape[0]
+    assert (freq[w == 0] == 0).all()
+    np.testing.assert_allclose(freq, w / w.sum(), atol=0.004)
+    # the ends of [0, 1): the first and the last weighted index
+    ends = jax.vmap(lambda x: weighted_index(jnp.asarray(w), x))(jnp.asarray([0.0, np.nextafter(1.0, 0, dtype=np.float32)]))
+    assert np.asarray(ends).tolist() == [1, 11]
+
+
+def _reference_covers(keys, bits, uncovered, candidate, max_viewpoints, min_gain):
+    """The set covers written out: every node recounted every pick, the pick's draw mapped
+    through the cumulative weights in node order."""
+    bits = np.where(candidate[:, None], bits, np.uint32(0))
+    count = lambda b: np.array([sum(bin(int(x)).count("1") for x in row) for row in b], np.int64)  # noqa: E731
+    out = []
+    for key in keys:
+        draws = np.asarray(jax.random.uniform(key, (max_viewpoints,)))
+        left, chosen = uncovered.copy(), np.zeros(bits.shape[0], bool)
+        rem = count(bits & left[None])
+        i = 0
+        while i < max_viewpoints and rem.max() >= min_gain:
+            w = np.where(rem >= min_gain, rem, 0)
+            total = int(w.sum())
+            target = min(int(np.float32(draws[i]) * np.float32(total)), total - 1)
+            k = int(np.argmax(np.cumsum(w) > target))
+            chosen[k] = True
+            left = left & ~bits[k]
+            rem = count(bits & left[None])
+            i += 1
+        out.append(chosen)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n_nodes,p_candidate", [(200, 0.6), (200, 1.0), (70, 0.0), (64, 0.5)])
+def test_bitset_covers_equal_the_written_out_covers(n_nodes, p_candidate):
+    """The covers gather the candidates' rows to the front and recount them in blocks; they
+    choose exactly what recounting every node every pick would, with any number of blocks."""
+    from dare_jax.planners.expert import bitset_covers
+
+    rng = np.random.default_rng(n_nodes + int(10 * p_candidate))
+    bits = (rng.integers(0, 2 ** 32, (n_nodes, 5), dtype=np.uint64)
+            & rng.integers(0, 2 ** 32, (n_nodes, 5), dtype=np.uint64)).astype(np.uint32)  # ~1/4 of the bits
+    candidate = rng.random(n_nodes) < p_candidate
+    uncovered = np.array([0xFFFFFFFF, 0xFFFF0000, 0xFFFFFFFF, 0x0F0F0F0F, 0xFFFFFFFF], np.uint32)
+    keys = jax.random.split(jax.random.PRNGKey(n_nodes), 4)
+    got = np.asarray(jax.jit(bitset_covers, static_argnums=(4, 5))(
+        keys, jnp.asarray(bits), jnp.asarray(uncovered), jnp.asarray(candidate), 12, 2))
+    want = _reference_covers(keys, bits, uncovered, candidate, 12, 2)
+    np.testing.assert_array_equal(got, want)
+    assert not (got & ~candidate[None]).any()
+    if p_candidate > 0:
+        assert got.sum(-1).min() >= 1

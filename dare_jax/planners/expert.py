@@ -31,6 +31,7 @@ Each step (the authors' ``update_ground_truth_graph`` and ``plan_coverage_paths`
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -152,33 +153,74 @@ def pack_bits(x: jax.Array) -> jax.Array:
     return jnp.sum(words << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
 
 
-def bitset_cover(key: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, candidate: jax.Array,
-                 max_viewpoints: int, min_gain: int = 1) -> jax.Array:
-    """One probabilistic greedy set cover on bitsets -> chosen bool[N].
+COVER_ROWS = 64  # the covers recount what each candidate still covers in blocks of this many rows
+
+
+def weighted_index(w: jax.Array, u: jax.Array) -> jax.Array:
+    """Index k with probability ``w[k] / sum(w)`` (int32 weights, not all 0) for ``u``
+    uniform in [0, 1): the inverse of the cumulative weights, found in two levels (row sums
+    of a near-square layout, then the chosen row), which is much cheaper than a cumulative
+    sum over all of ``w`` on the CPU. The float32 product ``u * total`` rounds; the bias it
+    leaves is below 1e-7 per index."""
+    n = w.shape[0]
+    cols = max(1, math.ceil(math.sqrt(n)))
+    rows = -(-n // cols)
+    wp = jnp.pad(w, (0, rows * cols - n)).reshape(rows, cols)
+    row_sum = wp.sum(1)
+    upto = jnp.cumsum(row_sum)
+    total = upto[-1]
+    target = jnp.minimum((u * total.astype(jnp.float32)).astype(jnp.int32), total - 1)
+    r = jnp.minimum(jnp.sum(upto <= target), rows - 1)
+    within = target - (upto[r] - row_sum[r])
+    c = jnp.sum(jnp.cumsum(wp[r]) <= within)
+    return r * cols + c
+
+
+def bitset_covers(keys: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, candidate: jax.Array,
+                  max_viewpoints: int, min_gain: int = 1) -> jax.Array:
+    """Probabilistic greedy set covers on bitsets, one a key -> chosen bool[tries, N].
 
     ``cover_bits`` uint32[N, W], ``uncovered`` uint32[W] (targets still to cover). Each
     pick samples a node with probability proportional to the popcount of what it still
     covers, among the nodes that still cover at least ``min_gain`` targets (the authors
     drop a node left with at most 1: ``min_gain = 2``); stops when none is left.
+
+    The candidates' rows are gathered to the front once for all tries, so each pick
+    recounts only the blocks of ``COVER_ROWS`` rows that hold candidates; a pick is one
+    uniform draw (``weighted_index``), drawn for every pick of a try up front.
     """
     n = cover_bits.shape[0]
-    bits = jnp.where(candidate[:, None], cover_bits, jnp.uint32(0))
+    size = -(-n // COVER_ROWS) * COVER_ROWS
+    (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)
+    bits = jnp.where((rows < n)[:, None], cover_bits[jnp.minimum(rows, n - 1)], jnp.uint32(0))
+    blocks = (candidate.sum() + COVER_ROWS - 1) // COVER_ROWS
 
-    def cond(c):
-        i, _, left, rem = c
-        return (i < max_viewpoints) & (rem.max() >= min_gain)
+    def recount(left):
+        def block(b, rem):
+            part = jax.lax.dynamic_slice_in_dim(bits, b * COVER_ROWS, COVER_ROWS)
+            got = jax.lax.population_count(part & left[None, :]).sum(-1, dtype=jnp.int32)
+            return jax.lax.dynamic_update_slice_in_dim(rem, got, b * COVER_ROWS, 0)
 
-    def body(c):
-        i, chosen, left, rem = c
-        k = jax.random.categorical(jax.random.fold_in(key, i),
-                                   jnp.where(rem >= min_gain, jnp.log(rem.astype(jnp.float32)), -jnp.inf))
-        left = left & ~bits[k]
-        rem = jax.lax.population_count(bits & left[None, :]).sum(-1)
-        return i + 1, chosen.at[k].set(True), left, rem
+        return jax.lax.fori_loop(0, blocks, block, jnp.zeros(size, jnp.int32))
 
-    rem0 = jax.lax.population_count(bits & uncovered[None, :]).sum(-1)
-    _, chosen, _, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros(n, jnp.bool_), uncovered, rem0))
-    return chosen
+    rem0 = recount(uncovered)
+
+    def one(key):
+        draws = jax.random.uniform(key, (max_viewpoints,))
+
+        def cond(c):
+            i, _, _, rem = c
+            return (i < max_viewpoints) & (rem.max() >= min_gain)
+
+        def body(c):
+            i, chosen, left, rem = c
+            k = weighted_index(jnp.where(rem >= min_gain, rem, 0), draws[i])
+            left = left & ~bits[k]
+            return i + 1, chosen.at[rows[k]].set(True, mode="drop"), left, recount(left)
+
+        return jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.zeros(n, jnp.bool_), uncovered, rem0))[1]
+
+    return jax.vmap(one)(keys)
 
 
 def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -262,8 +304,7 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
         candidate = prep.valid & reach & ~out
         same = jnp.all(live == es.last_live) & jnp.all(points == es.last_points) & jnp.all(out == es.out)
         uncovered = jnp.full(bits.shape[1], 0xFFFFFFFF, jnp.uint32)
-        covers = jax.vmap(lambda k: bitset_cover(k, bits, uncovered, candidate, v, min_gain=2))(
-            jax.random.split(k_try, tries))
+        covers = bitset_covers(jax.random.split(k_try, tries), bits, uncovered, candidate, v, min_gain=2)
         covers = jnp.where(same, jnp.broadcast_to(es.last_chosen, covers.shape), covers)
 
         firsts, costs = jax.vmap(lambda c, k: viewpoint_tour(prep.apsp, robot, c, v, tour_iters, restarts, k))(

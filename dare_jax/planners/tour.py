@@ -66,53 +66,76 @@ def _apply(tour, keys):
     return tour[jnp.argsort(keys, stable=True)]
 
 
+def _shifted(p: jax.Array, k: int, axis: int) -> jax.Array:
+    """``p`` read at index ``clip(x + k)`` along ``axis`` (k >= -1): static slices, no gather."""
+    n = p.shape[axis]
+    if k == 0:
+        return p
+    if k < 0:
+        return jnp.concatenate([jax.lax.slice_in_dim(p, 0, 1, axis=axis),
+                                jax.lax.slice_in_dim(p, 0, n - 1, axis=axis)], axis)
+    last = jax.lax.slice_in_dim(p, n - 1, n, axis=axis)
+    return jnp.concatenate([jax.lax.slice_in_dim(p, k, n, axis=axis)] + [last] * k, axis)
+
+
 def improve(tour: jax.Array, count: jax.Array, m: jax.Array, max_iters: int = 64) -> jax.Array:
     """Best-improvement 2-opt and or-opt (segments of 1..3, either direction) until no
-    move gains more than 1e-4 or ``max_iters`` moves."""
+    move gains more than 1e-4 or ``max_iters`` moves.
+
+    Each step reads the distances once, as the matrix in tour order ``p[x, y] = m[t[x], t[y]]``;
+    every move's terms are then ``p`` shifted by fixed offsets (slices), its transpose, or
+    its legs ``p[x, x + 1]``.
+    """
     n = tour.shape[0]
     pos = jnp.arange(n)
+    prv = jnp.clip(pos - 1, 0, n - 1)
+    nxt = jnp.clip(pos + 1, 0, n - 1)
+    i = pos[:, None]
+    j = pos[None, :]
+    ok_two = (i >= 1) & (j > i) & (j <= count)
 
-    def two_opt_best(t):
-        i = pos[:, None]
-        j = pos[None, :]
-        ok = (i >= 1) & (j > i) & (j <= count)
-        a, b = t[jnp.clip(i - 1, 0, n - 1)], t[i]
-        c, d = t[j], t[jnp.clip(j + 1, 0, n - 1)]
-        delta = m[a, c] + m[b, d] - m[a, b] - m[c, d]
-        delta = jnp.where(ok, delta, jnp.inf)
+    def best(delta, keys_of):
         k = jnp.argmin(delta)
         bi, bj = jnp.divmod(k, n)
-        keys = jnp.where((pos >= bi) & (pos <= bj), bi + bj - pos, pos).astype(jnp.float32)
-        return delta.reshape(-1)[k], keys
+        return delta.reshape(-1)[k], keys_of(k, bi, bj)
 
-    def or_opt_best(t, seg):
-        i = pos[:, None]  # segment t[i .. i+seg-1]
-        j = pos[None, :]  # insert between t[j] and t[j+1]
+    def two_opt(p, p_next, leg, leg_in):
+        # reverse t[i..j]: legs (t[i-1], t[i]) and (t[j], t[j+1]) become (t[i-1], t[j]) and (t[i], t[j+1])
+        delta = _shifted(p, -1, 0) + p_next - leg_in[:, None] - leg[None, :]
+        delta = jnp.where(ok_two, delta, jnp.inf)
+        return best(delta, lambda k, bi, bj: jnp.where((pos >= bi) & (pos <= bj), bi + bj - pos, pos)
+                    .astype(jnp.float32))
+
+    def or_opt(p, p_t, p_next, leg, seg):
+        # move the segment t[i .. e] (e = i + seg - 1) between t[j] and t[j + 1]
         e = i + seg - 1
         ok = (i >= 1) & (e <= count) & ((j < i - 1) | (j > e)) & (j <= count) & (j >= 0)
-        p, s0 = t[jnp.clip(i - 1, 0, n - 1)], t[jnp.clip(i, 0, n - 1)]
-        s1, q = t[jnp.clip(e, 0, n - 1)], t[jnp.clip(e + 1, 0, n - 1)]
-        x, y = t[j], t[jnp.clip(j + 1, 0, n - 1)]
-        # q may be the sentinel; if j == count the insertion is before the sentinel
-        removed = m[p, s0] + m[s1, q] - m[p, q]
-        fwd = m[x, s0] + m[s1, y] - m[x, y]
-        rev = m[x, s1] + m[s0, y] - m[x, y]
+        pe = jnp.clip(pos + seg - 1, 0, n - 1)
+        pq = jnp.clip(pos + seg, 0, n - 1)
+        # q = t[e + 1] may be the sentinel; if j == count the insertion is before the sentinel
+        removed = (p[prv, pos] + p[pe, pq] - p[prv, pq])[:, None]
+        fwd = p_t + _shifted(p_next, seg - 1, 0) - leg[None, :]  # m[t[j], t[i]] + m[t[e], t[j+1]] - m[t[j], t[j+1]]
+        rev = _shifted(p_t, seg - 1, 0) + p_next - leg[None, :]  # m[t[j], t[e]] + m[t[i], t[j+1]] - ...
         d_f = jnp.where(ok, fwd - removed, jnp.inf)
         d_r = jnp.where(ok, rev - removed, jnp.inf)
         use_rev = d_r < d_f
-        delta = jnp.minimum(d_f, d_r)
-        k = jnp.argmin(delta)
-        bi, bj = jnp.divmod(k, n)
-        r = use_rev.reshape(-1)[k]
-        off = (pos - bi).astype(jnp.float32)
-        off = jnp.where(r, seg - 1 - off, off)
-        in_seg = (pos >= bi) & (pos < bi + seg)
-        keys = jnp.where(in_seg, bj + (off + 1) / (seg + 1), pos.astype(jnp.float32))
-        return delta.reshape(-1)[k], keys
+
+        def keys_of(k, bi, bj):
+            off = (pos - bi).astype(jnp.float32)
+            off = jnp.where(use_rev.reshape(-1)[k], seg - 1 - off, off)
+            in_seg = (pos >= bi) & (pos < bi + seg)
+            return jnp.where(in_seg, bj + (off + 1) / (seg + 1), pos.astype(jnp.float32))
+
+        return best(jnp.minimum(d_f, d_r), keys_of)
 
     def step(carry):
         t, it, _ = carry
-        cands = [two_opt_best(t)] + [or_opt_best(t, s) for s in (1, 2, 3)]
+        p = m[t][:, t]
+        p_next = _shifted(p, 1, 1)  # p[x, y + 1]
+        p_t = p.T
+        leg = p[pos, nxt]  # (t[x], t[x + 1])
+        leg_in = p[prv, pos]  # (t[x - 1], t[x])
+        cands = [two_opt(p, p_next, leg, leg_in)] + [or_opt(p, p_t, p_next, leg, s) for s in (1, 2, 3)]
         deltas = jnp.stack([c[0] for c in cands])
         keys = jnp.stack([c[1] for c in cands])
         b = jnp.argmin(deltas)
