@@ -254,21 +254,27 @@ def _reference_covers(keys, bits, uncovered, candidate, max_viewpoints, min_gain
     return np.array(out)
 
 
-@pytest.mark.parametrize("n_nodes,p_candidate", [(200, 0.6), (200, 1.0), (70, 0.0), (64, 0.5)])
-def test_bitset_covers_equal_the_written_out_covers(n_nodes, p_candidate):
-    """The covers gather the candidates' rows to the front and recount them in blocks; they
-    choose exactly what recounting every node every pick would, with any number of blocks."""
+@pytest.mark.parametrize("n_nodes,p_candidate,n_words", [(200, 0.6, 5), (200, 1.0, 5), (70, 0.0, 5), (64, 0.5, 5),
+                                                         (130, 0.5, 150)])
+def test_bitset_covers_equal_the_written_out_covers(n_nodes, p_candidate, n_words):
+    """The covers gather the candidates' rows and their words with targets to the front and
+    recount them in blocks; they choose exactly what recounting every node every pick would,
+    with any number of blocks."""
     from dare_jax.planners.expert import bitset_covers
 
     rng = np.random.default_rng(n_nodes + int(10 * p_candidate))
-    bits = (rng.integers(0, 2 ** 32, (n_nodes, 5), dtype=np.uint64)
-            & rng.integers(0, 2 ** 32, (n_nodes, 5), dtype=np.uint64)).astype(np.uint32)  # ~1/4 of the bits
+    shape = (n_nodes, n_words)
+    bits = (rng.integers(0, 2 ** 32, shape, dtype=np.uint64) & rng.integers(0, 2 ** 32, shape, dtype=np.uint64)
+            & rng.integers(0, 2 ** 32, shape, dtype=np.uint64)).astype(np.uint32)  # ~1/8 of the bits
+    bits[:, 1::3] = 0  # words no node has a target in
     candidate = rng.random(n_nodes) < p_candidate
-    uncovered = np.array([0xFFFFFFFF, 0xFFFF0000, 0xFFFFFFFF, 0x0F0F0F0F, 0xFFFFFFFF], np.uint32)
+    uncovered = np.tile(np.array([0xFFFFFFFF, 0xFFFF0000, 0xFFFFFFFF, 0x0F0F0F0F, 0xFFFFFFFF], np.uint32),
+                        -(-n_words // 5))[:n_words]
     keys = jax.random.split(jax.random.PRNGKey(n_nodes), 4)
+    v = 12 if n_words < 64 else 40
     got = np.asarray(jax.jit(bitset_covers, static_argnums=(4, 5))(
-        keys, jnp.asarray(bits), jnp.asarray(uncovered), jnp.asarray(candidate), 12, 2))
-    want = _reference_covers(keys, bits, uncovered, candidate, 12, 2)
+        keys, jnp.asarray(bits), jnp.asarray(uncovered), jnp.asarray(candidate), v, 2))
+    want = _reference_covers(keys, bits, uncovered, candidate, v, 2)
     np.testing.assert_array_equal(got, want)
     assert not (got & ~candidate[None]).any()
     if p_candidate > 0:

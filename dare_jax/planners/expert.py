@@ -153,7 +153,8 @@ def pack_bits(x: jax.Array) -> jax.Array:
     return jnp.sum(words << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
 
 
-COVER_ROWS = 64  # the covers recount what each candidate still covers in blocks of this many rows
+# the covers recount what each candidate still covers in blocks of this many rows and words
+COVER_ROWS, COVER_WORDS = 32, 64
 
 
 def weighted_index(w: jax.Array, u: jax.Array) -> jax.Array:
@@ -185,23 +186,32 @@ def bitset_covers(keys: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, 
     covers, among the nodes that still cover at least ``min_gain`` targets (the authors
     drop a node left with at most 1: ``min_gain = 2``); stops when none is left.
 
-    The candidates' rows are gathered to the front once for all tries, so each pick
-    recounts only the blocks of ``COVER_ROWS`` rows that hold candidates; a pick is one
-    uniform draw (``weighted_index``), drawn for every pick of a try up front.
+    The candidates' rows, and the words any of them has a target in, are gathered to the
+    front once for all tries, so each pick recounts only the blocks of ``COVER_ROWS`` rows x
+    ``COVER_WORDS`` words that hold them; a pick is one uniform draw (``weighted_index``),
+    drawn for every pick of a try up front.
     """
-    n = cover_bits.shape[0]
+    n, w = cover_bits.shape
     size = -(-n // COVER_ROWS) * COVER_ROWS
     (rows,) = jnp.nonzero(candidate, size=size, fill_value=n)
     bits = jnp.where((rows < n)[:, None], cover_bits[jnp.minimum(rows, n - 1)], jnp.uint32(0))
-    blocks = (candidate.sum() + COVER_ROWS - 1) // COVER_ROWS
+    used = (bits != 0).any(0)  # words any candidate has a target in
+    (words,) = jnp.nonzero(used, size=-(-w // COVER_WORDS) * COVER_WORDS, fill_value=w)
+    bits = jnp.where((words < w)[None, :], bits[:, jnp.minimum(words, w - 1)], jnp.uint32(0))
+    uncovered = jnp.where(words < w, uncovered[jnp.minimum(words, w - 1)], jnp.uint32(0))
+    row_blocks = (candidate.sum() + COVER_ROWS - 1) // COVER_ROWS
+    word_blocks = (used.sum() + COVER_WORDS - 1) // COVER_WORDS
 
     def recount(left):
         def block(b, rem):
-            part = jax.lax.dynamic_slice_in_dim(bits, b * COVER_ROWS, COVER_ROWS)
-            got = jax.lax.population_count(part & left[None, :]).sum(-1, dtype=jnp.int32)
-            return jax.lax.dynamic_update_slice_in_dim(rem, got, b * COVER_ROWS, 0)
+            rb, wb = jnp.divmod(b, word_blocks)
+            part = jax.lax.dynamic_slice(bits, (rb * COVER_ROWS, wb * COVER_WORDS), (COVER_ROWS, COVER_WORDS))
+            part = part & jax.lax.dynamic_slice_in_dim(left, wb * COVER_WORDS, COVER_WORDS)[None, :]
+            got = jax.lax.dynamic_slice_in_dim(rem, rb * COVER_ROWS, COVER_ROWS)
+            got = got + jax.lax.population_count(part).sum(-1, dtype=jnp.int32)
+            return jax.lax.dynamic_update_slice_in_dim(rem, got, rb * COVER_ROWS, 0)
 
-        return jax.lax.fori_loop(0, blocks, block, jnp.zeros(size, jnp.int32))
+        return jax.lax.fori_loop(0, row_blocks * word_blocks, block, jnp.zeros(size, jnp.int32))
 
     rem0 = recount(uncovered)
 

@@ -62,8 +62,20 @@ def nearest_neighbour(m: jax.Array, active: jax.Array) -> tuple[jax.Array, jax.A
     return tour.astype(jnp.int32), count
 
 
+def first_min(x: jax.Array) -> jax.Array:
+    """``jnp.argmin`` of the flattened ``x`` (no NaN): the first index of the minimum, as two
+    plain reductions, which XLA's CPU backend runs several times faster than its arg-reduce."""
+    x = x.reshape(-1)
+    return jnp.min(jnp.where(x == x.min(), jnp.arange(x.shape[0], dtype=jnp.int32), x.shape[0]))
+
+
 def _apply(tour, keys):
-    return tour[jnp.argsort(keys, stable=True)]
+    """``tour[argsort(keys, stable=True)]``, by ranks: one [n, n] comparison, no sort."""
+    n = keys.shape[0]
+    x = jnp.arange(n)
+    before = (keys[None, :] < keys[:, None]) | ((keys[None, :] == keys[:, None]) & (x[None, :] < x[:, None]))
+    rank = before.sum(1)
+    return jnp.sum(jnp.where(rank[None, :] == x[:, None], tour[None, :], 0), 1).astype(tour.dtype)
 
 
 def _shifted(p: jax.Array, k: int, axis: int) -> jax.Array:
@@ -95,7 +107,7 @@ def improve(tour: jax.Array, count: jax.Array, m: jax.Array, max_iters: int = 64
     ok_two = (i >= 1) & (j > i) & (j <= count)
 
     def best(delta, keys_of):
-        k = jnp.argmin(delta)
+        k = first_min(delta)
         bi, bj = jnp.divmod(k, n)
         return delta.reshape(-1)[k], keys_of(k, bi, bj)
 
