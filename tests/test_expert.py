@@ -92,6 +92,24 @@ def test_demos_corpus_without_a_batch_record_resumes_at_its_batch(tmp_path):
         generate("generated:3:0", 0, 0, out, TINY, batch=1)
 
 
+def test_demos_corpus_of_another_planner_version_is_refused(tmp_path):
+    """A corpus records the version of the planner's random draws: one begun by another
+    version (here the first, whose manifests hold no version) is refused by name, not
+    finished with other draws."""
+    from dare_jax.data.manifest import MANIFEST
+    from dare_jax.planners.expert import VERSION
+
+    out = tmp_path / "corpus"
+    generate("generated:3:0", 0, 0, out, TINY, batch=2)
+    m = json.loads((out / MANIFEST).read_text())
+    assert m["meta"]["planner_version"] == VERSION
+    assert generate("generated:3:0", 0, 0, out, TINY, batch=2)["episodes_run"] == 0
+    del m["meta"]["planner_version"]
+    (out / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DareError, match=f"made by version 1 of the optimal planner.*version {VERSION}"):
+        generate("generated:3:0", 0, 0, out, TINY, batch=2)
+
+
 @pytest.mark.slow  # two worker processes, each compiling the expert, three times: ~1.5 min
 def test_demos_workers_merge(tmp_path, capsys):
     from dare_jax.cli import main
@@ -279,3 +297,33 @@ def test_bitset_covers_equal_the_written_out_covers(n_nodes, p_candidate, n_word
     assert not (got & ~candidate[None]).any()
     if p_candidate > 0:
         assert got.sum(-1).min() >= 1
+
+
+def test_belief_bits_equal_the_dense_observer_table():
+    """The belief frontier points' observer bits, computed a word (32 points) at a time up to
+    the real count, equal the dense [node, point] table packed, at the start and mid-episode
+    (frontier counts that do and do not fill their last word)."""
+    from dare_jax.env import env as E
+    from dare_jax.graph.utility import observations
+    from dare_jax.planners.expert import belief_bits, dense_cover, pack_bits
+    from dare_jax.planners.classic import nearest_act
+
+    free, start = tiny_maps(2)
+
+    @jax.jit
+    def both(state):
+        g = state.graph
+        node, sees = observations(state.belief, g.frontiers, state.start, g.valid, TINY)
+        width = 32 * -(-g.frontiers.cells.shape[0] // 32)
+        return belief_bits(state, TINY), pack_bits(dense_cover(node, sees, TINY.n_nodes, width))
+
+    step = jax.jit(lambda s: E.step(s, nearest_act((), s)[0], TINY)[0])
+    counts = set()
+    for m in range(2):
+        state = E.reset(jax.random.PRNGKey(m), jnp.asarray(free[m]), jnp.asarray(start[m]), TINY)
+        for _ in range(6):
+            got, want = both(state)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+            counts.add(int(state.graph.frontiers.count))
+            state = step(state)
+    assert len(counts) > 3 and any(c % 32 for c in counts) and max(counts) > 32, counts

@@ -91,9 +91,17 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
         meta["first_episode"] = first_episode
     if takeover:
         meta.update(takeover=str(takeover), takeover_max=int(takeover_max))
+    pl = get_planner(planner, cfg)
+    if pl.version != 1:
+        meta["planner_version"] = pl.version
+    if (out / MANIFEST).is_file():
+        stored = load_manifest(out)["meta"].get("planner_version", 1)
+        if stored != pl.version:
+            raise DareError(f"corpus {out} was made by version {stored} of the {planner} planner, whose random "
+                            f"draws differ from this one's (version {pl.version}); finish it with the dare-jax "
+                            f"that started it, or start a new corpus")
     writer = CorpusWriter(out, cfg, meta, shard_episodes, resume=True)
     todo = np.array([e for e in rng if e not in writer.done_episodes], np.int64)
-    pl = get_planner(planner, cfg)
     if takeover:
         from dare_jax.model.planner import load_dare
         from dare_jax.planners.takeover import make_takeover

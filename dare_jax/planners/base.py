@@ -35,6 +35,9 @@ class Planner:
     description: str = ""
     params: Any = dataclasses.field(default=None, compare=False, hash=False, repr=False)
     uses_params: bool = False
+    # raised when the planner's choices for the same keys change (its random draws): a
+    # demonstration corpus records it and resumes only with the version that started it
+    version: int = 1
 
     def with_params(self, params) -> "Planner":
         return dataclasses.replace(self, params=params)

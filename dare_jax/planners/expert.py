@@ -240,12 +240,33 @@ def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.A
     g = state.graph
     live = live_frontiers(prep, state.belief)
     gt_bits = prep.cover_bits & pack_bits(live)[None, :]
-    fb = g.frontiers.cells.shape[0]
-    width = 32 * -(-fb // 32)
-    b_node, b_sees = observations(state.belief, g.frontiers, state.start, g.valid, cfg)
-    b_bits = pack_bits(dense_cover(b_node, b_sees, cfg.n_nodes, width))
     points = jnp.where(g.frontiers.mask[:, None], g.frontiers.cells, -1)
-    return jnp.concatenate([gt_bits, b_bits], -1), live, points
+    return jnp.concatenate([gt_bits, belief_bits(state, cfg)], -1), live, points
+
+
+def belief_bits(state, cfg: EnvConfig) -> jax.Array:
+    """uint32[N, Fb / 32]: node n observes belief frontier point f (bit f). The points are
+    compacted at the front of their padded list, so only the words up to the real count are
+    computed, 32 points (one word) at a time; a node is at most once among a point's
+    observers, so adding each observer's bit sets it."""
+    g = state.graph
+    fr = g.frontiers
+    fb = fr.cells.shape[0]
+    words = -(-fb // 32)
+    cells = jnp.pad(fr.cells, ((0, 32 * words - fb), (0, 0)))
+    mask = jnp.pad(fr.mask, (0, 32 * words - fb))
+    bit = jnp.uint32(1) << jnp.arange(32, dtype=jnp.uint32)
+
+    def word(c, out):
+        part = Frontiers(cells=jax.lax.dynamic_slice_in_dim(cells, 32 * c, 32),
+                         mask=jax.lax.dynamic_slice_in_dim(mask, 32 * c, 32), count=fr.count, overflow=fr.overflow)
+        node, sees = observations(state.belief, part, state.start, g.valid, cfg)  # [32, P]
+        col = jnp.zeros(cfg.n_nodes, jnp.uint32).at[node.reshape(-1)].add(
+            jnp.where(sees, bit[:, None], jnp.uint32(0)).reshape(-1))
+        return jax.lax.dynamic_update_slice_in_dim(out, col[:, None], c, 1)
+
+    used = (jnp.minimum(fr.count, fb) + 31) // 32
+    return jax.lax.fori_loop(0, used, word, jnp.zeros((cfg.n_nodes, words), jnp.uint32))
 
 
 def viewpoint_tour(apsp: jax.Array, robot: jax.Array, chosen: jax.Array, max_viewpoints: int, iters: int,
@@ -281,6 +302,11 @@ def hop_tie_break(via: jax.Array, robot: jax.Array, target: jax.Array, off: jax.
     # lengths differ by >= 0.9 m between offset classes, so 1e-3 * cos only orders equal lengths
     score = jnp.where(via <= via.min() + TIE_M, length + 1e-3 * cos, -jnp.inf)
     return jnp.argmax(score)
+
+
+# version 2: a set-cover pick is one uniform draw through the cumulative weights (version 1
+# drew Gumbel noise for every node), the same distribution from other draws
+VERSION = 2
 
 
 # cached: an equal call returns the same Planner, so jit reuses its compiled rollout
@@ -341,7 +367,7 @@ def make_expert(cfg: EnvConfig, tries: int = 10, max_viewpoints: int = 48, tour_
                           last_target=jnp.where(has, target, -1).astype(jnp.int32))
         return hop.astype(jnp.int32), new, plan
 
-    return Planner("optimal", init, act,
+    return Planner("optimal", init, act, version=VERSION,
                    description=f"ground-truth set cover ({tries} tries) + open TSP (JAX), Algorithm 1")
 
 
