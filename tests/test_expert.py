@@ -65,6 +65,10 @@ def test_demos_generate_resume_and_read(tmp_path):
         generate("generated:3:0", 4, 0, out, cfg, shard="0/2", batch=1, shard_episodes=1)
     info = corpus_info([out])
     assert info["episodes"] == r1["kept"]
+    # the ground-truth planner's episodes themselves, pinned (its covers' draws and its tours)
+    m = json.loads((out / "manifest.json").read_text())
+    got = {e["index"]: (round(e["distance_m"], 3), e["steps"]) for e in m["episodes"]}
+    assert got == {0: (52.944, 7), 1: (58.833, 8)}, got
     reader = CorpusReader([out], cfg, split="all")
     batch = next(reader.batches(4, epochs=1, shuffle=False))
     assert batch["node_features"].shape == (4, 2, cfg.n_nodes, 5)

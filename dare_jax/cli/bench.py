@@ -41,11 +41,13 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
 
 
 def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episodes: int = 32,
-           max_steps: int = STEP_CAP, seed: int = 0,
+           max_steps: int = STEP_CAP, seed: int = 0, workers: int | None = None,
            json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """Ground-truth planner: episodes per hour and seconds per planning step at each batch
     size, in batches as ``demos`` runs them and, beside that, streamed (a slot refilled as
-    its episode ends). The headline is the fastest batch.
+    its episode ends); then the same episodes split over ``--workers`` single-threaded
+    processes side by side at batch 1, as ``demos --workers`` runs them. The headline is
+    the fastest of these.
 
     Args:
         maps: the maps (a folder, a file or ``generated:N:SEED``), taken in turn by the episodes.
@@ -53,22 +55,31 @@ def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episo
         episodes: episodes timed at each batch size, in batches and then streamed.
         max_steps: the step cap of an episode.
         seed: the episodes' keys.
+        workers: processes side by side (default: the cores this process may use; 1: none).
     """
     from dare_jax.core.errors import DareError
-    from dare_jax.evaluation.bench import bench_stream
+    from dare_jax.core.threads import available_cores
+    from dare_jax.evaluation.bench import bench_expert_workers, bench_stream
 
     if episodes < max(batch):
         raise DareError(f"--episodes ({episodes}) must be at least the largest --batch ({max(batch)})")
+    workers = available_cores() if workers is None else workers
+    if workers < 1:
+        raise DareError(f"--workers must be at least 1, got {workers}")
     rows = []
     for b in batch:
         res = bench_stream("optimal", batch=b, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)
-        rows.append({"batch": b, **res["batched"], "streamed": res["streamed"],
+        rows.append({"batch": b, "workers": 1, **res["batched"], "streamed": res["streamed"],
                      "streamed_speedup": res["speedup"], "mean_steps": res["mean_steps"],
                      "success_rate": res["success_rate"], "compile_s": res["compile_s"]})
-    best = max(rows, key=lambda r: r["episodes_per_hour"])
+    par = None
+    if workers > 1:
+        par = bench_expert_workers(min(workers, episodes), 1, episodes, maps, max_steps, seed)
+    best = max(rows + ([par] if par else []), key=lambda r: r["episodes_per_hour"])
     out = {"benchmark": "expert", "device": res["device"], "maps": maps, "episodes": episodes,
            "episodes_per_hour": best["episodes_per_hour"], "s_per_planning_step": best["s_per_planning_step"],
-           "best_batch": best["batch"], "mean_steps": best["mean_steps"], "results": rows,
+           "best_batch": best["batch"], "best_workers": best["workers"], "mean_steps": best["mean_steps"],
+           "results": rows, "workers": par,
            "authors_reference": {"episodes_per_hour_two_processes": 69, "s_per_planning_step": 1.25}}
     print(json.dumps(out, indent=None if json_out else 2))
 

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.core.stop import check_stop
+from dare_jax.core.threads import one_xla_thread_env
 from dare_jax.data.manifest import DEMOS_LEGACY_BATCH as LEGACY_BATCH
 from dare_jax.data.manifest import MANIFEST, load_manifest
 from dare_jax.data.reader import episode_range
@@ -169,9 +170,7 @@ def run_workers(args: list[str], out: Path, workers: int) -> dict:
 
     parts_dir = out.with_name(out.name + ".parts")
     parts = [parts_dir / f"part-{i}" for i in range(workers)]
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-                        " intra_op_parallelism_threads=1").strip()
+    env = one_xla_thread_env()
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "dare_jax", "demos", *args, "--shard", f"{i}/{workers}",
                                "--out", str(p)], env=env) for i, p in enumerate(parts)]

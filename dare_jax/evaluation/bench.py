@@ -185,3 +185,107 @@ def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int =
 def _timing(wall_s: float, episodes: int, steps: int) -> dict:
     return {"wall_s": round(wall_s, 2), "episodes_per_hour": round(3600 * episodes / wall_s, 1),
             "s_per_planning_step": round(wall_s / steps, 5)}
+
+
+def _expert_episodes(maps: str, episodes: int, max_steps: int, seed: int):
+    from dare_jax.evaluation.harness import episode_keys
+
+    cfg = dataclasses.replace(EnvConfig(), max_steps=max_steps)
+    _, free, start = resolve_maps(maps, cfg)
+    return cfg, episode_keys(seed, episodes), _tile(free, episodes), _tile(start, episodes)
+
+
+def expert_worker() -> None:
+    """One process of ``bench_expert_workers`` (argument: its JSON settings): compiles the
+    ground-truth rollout for its share of the episodes, says ``ready``, waits for a line on
+    stdin, runs the share in batches and prints its timing as JSON."""
+    import json
+    import sys
+
+    from dare_jax.planners import get_planner
+    from dare_jax.planners.rollout import compile_rollout
+
+    a = json.loads(sys.argv[1])
+    cfg, keys, free, start = _expert_episodes(a["maps"], a["episodes"], a["max_steps"], a["seed"])
+    mine = np.arange(a["first"], a["stop"])
+    batch = a["batch"]
+    pad = np.concatenate([mine, np.full(-len(mine) % batch, mine[-1])])
+
+    def setup(pos):
+        return keys[pos], jnp.asarray(free[pos]), jnp.asarray(start[pos])
+
+    t0 = time.perf_counter()
+    run = compile_rollout(get_planner("optimal", cfg), *setup(pad[:batch]), cfg, cfg.max_steps)
+    jax.block_until_ready(run(*setup(pad[:batch])))  # the first call, untimed
+    compile_s = time.perf_counter() - t0
+    print("ready", flush=True)
+    sys.stdin.readline()
+    t0 = time.perf_counter()
+    steps = 0
+    for b in range(0, len(pad), batch):
+        st, _ = run(*setup(pad[b:b + batch]))
+        steps += int(np.asarray(st.steps)[:len(mine) - b].sum())  # the padding's copies not counted
+    print(json.dumps({"episodes": len(mine), "steps": steps, "wall_s": time.perf_counter() - t0,
+                      "compile_s": compile_s}), flush=True)
+
+
+def bench_expert_workers(workers: int, batch: int = 1, episodes: int = 32, maps: str = "generated:16:0",
+                         max_steps: int = STEP_CAP, seed: int = 0) -> dict:
+    """Episodes per hour of ``workers`` single-threaded processes side by side (as ``demos
+    --workers``), each running its contiguous share of the same episodes in batches: every
+    worker compiles first, then all start together; the rate is all episodes over the
+    slowest worker's time."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    from dare_jax.core.errors import DareError
+    from dare_jax.core.threads import one_xla_thread_env
+
+    if not 1 <= workers <= episodes:
+        raise DareError(f"--workers must be between 1 and --episodes ({episodes}), got {workers}")
+    bounds = np.linspace(0, episodes, workers + 1).round().astype(int)
+    code = "from dare_jax.evaluation.bench import expert_worker; expert_worker()"
+    with tempfile.TemporaryDirectory() as tmp:
+        procs, logs = [], []
+        for i in range(workers):
+            args = {"maps": maps, "episodes": episodes, "max_steps": max_steps, "seed": seed, "batch": batch,
+                    "first": int(bounds[i]), "stop": int(bounds[i + 1])}
+            logs.append(open(f"{tmp}/worker-{i}.log", "w+"))
+            procs.append(subprocess.Popen([sys.executable, "-c", code, json.dumps(args)], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, stderr=logs[-1], text=True,
+                                          env=one_xla_thread_env()))
+
+        def failed(i):
+            for p in procs:
+                p.kill()
+            logs[i].seek(0)
+            tail = logs[i].read().strip().splitlines()[-1:] or ["no output"]
+            return DareError(f"bench expert: worker {i} of {workers} failed: {tail[0]}")
+
+        try:
+            for i, p in enumerate(procs):
+                if p.stdout.readline().strip() != "ready":
+                    raise failed(i)
+            for p in procs:
+                p.stdin.write("go\n")
+                p.stdin.flush()
+            rows = []
+            for i, p in enumerate(procs):
+                line = p.stdout.readline()
+                if p.wait() != 0 or not line:
+                    raise failed(i)
+                rows.append(json.loads(line))
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+            for f in logs:
+                f.close()
+    wall = max(r["wall_s"] for r in rows)
+    steps = sum(r["steps"] for r in rows)
+    return {"workers": workers, "batch": batch, "episodes": episodes, **_timing(wall, episodes, steps),
+            "mean_steps": round(steps / episodes, 1), "compile_s": round(max(r["compile_s"] for r in rows), 2),
+            "per_worker": [{"episodes": r["episodes"], "wall_s": round(r["wall_s"], 2),
+                            "episodes_per_hour": round(3600 * r["episodes"] / r["wall_s"], 1)} for r in rows]}
