@@ -58,3 +58,17 @@ def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
         assert min(ms.values()) > 0 and ms["total"] >= ms["graph"] + ms["encoder"]
     assert res["speedup_vs_teacher"] == round(res["teacher"]["ms_per_call"]["total"] / res["ms_per_call"]["total"], 2)
     assert res["target_ms"] == 4.0 and res["within_target"] == (res["ms_per_call"]["total"] <= 4.0)
+
+
+def test_bench_expert_workers_run_their_shares_side_by_side():
+    """Two single-threaded worker processes: each compiles, then both run their share of the
+    episodes together; the rate is all episodes over the slower worker's time."""
+    from dare_jax.core.errors import DareError
+    from dare_jax.evaluation.bench import bench_expert_workers
+
+    res = bench_expert_workers(2, batch=1, episodes=3, maps="generated:2:0", max_steps=5, cfg=TINY)
+    assert res["workers"] == 2 and [w["episodes"] for w in res["per_worker"]] in ([1, 2], [2, 1])
+    assert 0 < res["mean_steps"] <= 5 and res["wall_s"] == max(w["wall_s"] for w in res["per_worker"])
+    assert res["episodes_per_hour"] > 0
+    with pytest.raises(DareError, match="--workers must be between 1 and --episodes"):
+        bench_expert_workers(4, episodes=3, cfg=TINY)

@@ -187,10 +187,10 @@ def _timing(wall_s: float, episodes: int, steps: int) -> dict:
             "s_per_planning_step": round(wall_s / steps, 5)}
 
 
-def _expert_episodes(maps: str, episodes: int, max_steps: int, seed: int):
+def _expert_episodes(maps: str, episodes: int, max_steps: int, seed: int, cfg: EnvConfig):
     from dare_jax.evaluation.harness import episode_keys
 
-    cfg = dataclasses.replace(EnvConfig(), max_steps=max_steps)
+    cfg = dataclasses.replace(cfg, max_steps=max_steps)
     _, free, start = resolve_maps(maps, cfg)
     return cfg, episode_keys(seed, episodes), _tile(free, episodes), _tile(start, episodes)
 
@@ -206,7 +206,8 @@ def expert_worker() -> None:
     from dare_jax.planners.rollout import compile_rollout
 
     a = json.loads(sys.argv[1])
-    cfg, keys, free, start = _expert_episodes(a["maps"], a["episodes"], a["max_steps"], a["seed"])
+    cfg, keys, free, start = _expert_episodes(a["maps"], a["episodes"], a["max_steps"], a["seed"],
+                                              EnvConfig(**a["cfg"]))
     mine = np.arange(a["first"], a["stop"])
     batch = a["batch"]
     pad = np.concatenate([mine, np.full(-len(mine) % batch, mine[-1])])
@@ -230,7 +231,7 @@ def expert_worker() -> None:
 
 
 def bench_expert_workers(workers: int, batch: int = 1, episodes: int = 32, maps: str = "generated:16:0",
-                         max_steps: int = STEP_CAP, seed: int = 0) -> dict:
+                         max_steps: int = STEP_CAP, seed: int = 0, cfg: EnvConfig | None = None) -> dict:
     """Episodes per hour of ``workers`` single-threaded processes side by side (as ``demos
     --workers``), each running its contiguous share of the same episodes in batches: every
     worker compiles first, then all start together; the rate is all episodes over the
@@ -251,7 +252,7 @@ def bench_expert_workers(workers: int, batch: int = 1, episodes: int = 32, maps:
         procs, logs = [], []
         for i in range(workers):
             args = {"maps": maps, "episodes": episodes, "max_steps": max_steps, "seed": seed, "batch": batch,
-                    "first": int(bounds[i]), "stop": int(bounds[i + 1])}
+                    "first": int(bounds[i]), "stop": int(bounds[i + 1]), "cfg": (cfg or EnvConfig()).to_dict()}
             logs.append(open(f"{tmp}/worker-{i}.log", "w+"))
             procs.append(subprocess.Popen([sys.executable, "-c", code, json.dumps(args)], stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, stderr=logs[-1], text=True,
