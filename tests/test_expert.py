@@ -68,7 +68,7 @@ def test_demos_generate_resume_and_read(tmp_path):
     # the ground-truth planner's episodes themselves, pinned (its covers' draws and its tours)
     m = json.loads((out / "manifest.json").read_text())
     got = {e["index"]: (round(e["distance_m"], 3), e["steps"]) for e in m["episodes"]}
-    assert got == {0: (52.944, 7), 1: (58.833, 8)}, got
+    assert got == {0: (45.657, 8), 1: (65.889, 9)}, got
     reader = CorpusReader([out], cfg, split="all")
     batch = next(reader.batches(4, epochs=1, shuffle=False))
     assert batch["node_features"].shape == (4, 2, cfg.n_nodes, 5)
@@ -242,14 +242,15 @@ def test_weighted_index_samples_in_proportion_and_never_a_zero_weight():
     from dare_jax.planners.expert import weighted_index
 
     w = np.array([0, 3, 0, 1, 6, 0, 0, 10, 2, 0, 0, 7, 0], np.int32)  # 13 weights: a ragged last row
-    u = jax.random.uniform(jax.random.PRNGKey(3), (200_000,))
-    picks = np.asarray(jax.jit(jax.vmap(lambda x: weighted_index(jnp.asarray(w), x)))(u))
+    r = jax.random.bits(jax.random.PRNGKey(3), (200_000,), jnp.uint32)
+    pick = jax.jit(jax.vmap(lambda x: weighted_index(jnp.asarray(w), x)))
+    picks = np.asarray(pick(r))
     freq = np.bincount(picks, minlength=w.shape[0]) / picks.shape[0]
     assert (freq[w == 0] == 0).all()
     np.testing.assert_allclose(freq, w / w.sum(), atol=0.004)
-    # the ends of [0, 1): the first and the last weighted index
-    ends = jax.vmap(lambda x: weighted_index(jnp.asarray(w), x))(jnp.asarray([0.0, np.nextafter(1.0, 0, dtype=np.float32)]))
-    assert np.asarray(ends).tolist() == [1, 11]
+    # every residue: index k owns exactly w[k] of the sum(w) residues, in index order
+    owners = np.asarray(pick(jnp.arange(w.sum(), dtype=jnp.uint32)))
+    assert owners.tolist() == np.repeat(np.arange(w.shape[0]), w).tolist()
 
 
 def _reference_covers(keys, bits, uncovered, candidate, max_viewpoints, min_gain):
@@ -259,14 +260,14 @@ def _reference_covers(keys, bits, uncovered, candidate, max_viewpoints, min_gain
     count = lambda b: np.array([sum(bin(int(x)).count("1") for x in row) for row in b], np.int64)  # noqa: E731
     out = []
     for key in keys:
-        draws = np.asarray(jax.random.uniform(key, (max_viewpoints,)))
+        draws = np.asarray(jax.random.bits(key, (max_viewpoints,), jnp.uint32))
         left, chosen = uncovered.copy(), np.zeros(bits.shape[0], bool)
         rem = count(bits & left[None])
         i = 0
         while i < max_viewpoints and rem.max() >= min_gain:
             w = np.where(rem >= min_gain, rem, 0)
             total = int(w.sum())
-            target = min(int(np.float32(draws[i]) * np.float32(total)), total - 1)
+            target = int(draws[i]) % total
             k = int(np.argmax(np.cumsum(w) > target))
             chosen[k] = True
             left = left & ~bits[k]

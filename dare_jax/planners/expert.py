@@ -157,24 +157,25 @@ def pack_bits(x: jax.Array) -> jax.Array:
 COVER_ROWS, COVER_WORDS = 32, 64
 
 
-def weighted_index(w: jax.Array, u: jax.Array) -> jax.Array:
-    """Index k with probability ``w[k] / sum(w)`` (int32 weights, not all 0) for ``u``
-    uniform in [0, 1): the inverse of the cumulative weights, found in two levels (row sums
-    of a near-square layout, then the chosen row), which is much cheaper than a cumulative
-    sum over all of ``w`` on the CPU. The float32 product ``u * total`` rounds; the bias it
-    leaves is below 1e-7 per index."""
+def weighted_index(w: jax.Array, r: jax.Array) -> jax.Array:
+    """Index k with probability ``w[k] / sum(w)`` (int32 weights, not all 0) for ``r`` a
+    uniform uint32: the inverse of the cumulative weights at ``r mod sum(w)``, found in two
+    levels (row sums of a near-square layout, then the chosen row), which is much cheaper
+    than a cumulative sum over all of ``w`` on the CPU. The modulo leaves each index's
+    probability exact to a relative ``sum(w) / 2**32`` (below 1e-4 for the sums of the
+    ground-truth planner's covers, a few hundred thousand at most)."""
     n = w.shape[0]
     cols = max(1, math.ceil(math.sqrt(n)))
     rows = -(-n // cols)
     wp = jnp.pad(w, (0, rows * cols - n)).reshape(rows, cols)
     row_sum = wp.sum(1)
     upto = jnp.cumsum(row_sum)
-    total = upto[-1]
-    target = jnp.minimum((u * total.astype(jnp.float32)).astype(jnp.int32), total - 1)
-    r = jnp.minimum(jnp.sum(upto <= target), rows - 1)
-    within = target - (upto[r] - row_sum[r])
-    c = jnp.sum(jnp.cumsum(wp[r]) <= within)
-    return r * cols + c
+    total = jnp.maximum(upto[-1], 1)
+    target = (r % total.astype(jnp.uint32)).astype(jnp.int32)
+    i = jnp.minimum(jnp.sum(upto <= target), rows - 1)
+    within = target - (upto[i] - row_sum[i])
+    c = jnp.sum(jnp.cumsum(wp[i]) <= within)
+    return i * cols + c
 
 
 def bitset_covers(keys: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, candidate: jax.Array,
@@ -188,7 +189,7 @@ def bitset_covers(keys: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, 
 
     The candidates' rows, and the words any of them has a target in, are gathered to the
     front once for all tries, so each pick recounts only the blocks of ``COVER_ROWS`` rows x
-    ``COVER_WORDS`` words that hold them; a pick is one uniform draw (``weighted_index``),
+    ``COVER_WORDS`` words that hold them; a pick is one uniform uint32 (``weighted_index``),
     drawn for every pick of a try up front.
     """
     n, w = cover_bits.shape
@@ -216,7 +217,7 @@ def bitset_covers(keys: jax.Array, cover_bits: jax.Array, uncovered: jax.Array, 
     rem0 = recount(uncovered)
 
     def one(key):
-        draws = jax.random.uniform(key, (max_viewpoints,))
+        draws = jax.random.bits(key, (max_viewpoints,), jnp.uint32)
 
         def cond(c):
             i, _, _, rem = c
