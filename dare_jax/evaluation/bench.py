@@ -267,17 +267,19 @@ def bench_expert_workers(workers: int, batch: int = 1, episodes: int = 32, maps:
 
         try:
             for i, p in enumerate(procs):
-                if p.stdout.readline().strip() != "ready":
+                while (line := p.stdout.readline()) and line.strip() != "ready":
+                    pass  # anything a library printed first
+                if not line:
                     raise failed(i)
             for p in procs:
                 p.stdin.write("go\n")
                 p.stdin.flush()
             rows = []
             for i, p in enumerate(procs):
-                line = p.stdout.readline()
-                if p.wait() != 0 or not line:
+                lines = [x for x in p.stdout.read().splitlines() if x.strip()]
+                if p.wait() != 0 or not lines:
                     raise failed(i)
-                rows.append(json.loads(line))
+                rows.append(json.loads(lines[-1]))
         finally:
             for p in procs:
                 if p.poll() is None:
