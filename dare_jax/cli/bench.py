@@ -63,9 +63,7 @@ def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episo
 
     if episodes < max(batch):
         raise DareError(f"--episodes ({episodes}) must be at least the largest --batch ({max(batch)})")
-    workers = available_cores() if workers is None else workers
-    if workers < 1:
-        raise DareError(f"--workers must be at least 1, got {workers}")
+    workers = available_cores() if workers is None else workers  # the flag table checks >= 1
     rows = []
     for b in batch:
         res = bench_stream("optimal", batch=b, episodes=episodes, maps=maps, max_steps=max_steps, seed=seed)

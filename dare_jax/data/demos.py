@@ -80,14 +80,13 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
             "skip_maps": skip_maps,
             "episodes": episodes, "seed": seed, "shard": shard, "random_start": random_start,
             "max_steps": cfg.max_steps, "batch": batch}
-    if (out / MANIFEST).is_file():
-        stored = load_manifest(out)["meta"]
-        if stored.get("producer") == meta["producer"] and "batch" not in stored:
-            # made before the batch size was recorded, at the batch size then the default
-            if batch != LEGACY_BATCH:
-                raise DareError(f"corpus {out} was made at --batch {LEGACY_BATCH} (its manifest predates the "
-                                f"batch record); resume it with --batch {LEGACY_BATCH}")
-            del meta["batch"]
+    stored = load_manifest(out)["meta"] if (out / MANIFEST).is_file() else {}
+    if stored.get("producer") == meta["producer"] and "batch" not in stored:
+        # made before the batch size was recorded, at the batch size then the default
+        if batch != LEGACY_BATCH:
+            raise DareError(f"corpus {out} was made at --batch {LEGACY_BATCH} (its manifest predates the "
+                            f"batch record); resume it with --batch {LEGACY_BATCH}")
+        del meta["batch"]
     if first_episode:
         meta["first_episode"] = first_episode
     if takeover:
@@ -95,12 +94,11 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
     pl = get_planner(planner, cfg)
     if pl.version != 1:
         meta["planner_version"] = pl.version
-    if (out / MANIFEST).is_file():
-        stored = load_manifest(out)["meta"].get("planner_version", 1)
-        if stored != pl.version:
-            raise DareError(f"corpus {out} was made by version {stored} of the {planner} planner, whose random "
-                            f"draws differ from this one's (version {pl.version}); finish it with the dare-jax "
-                            f"that started it, or start a new corpus")
+    made_by = stored.get("planner_version", 1)  # manifests before the record: version 1
+    if stored and made_by != pl.version:
+        raise DareError(f"corpus {out} was made by version {made_by} of the {planner} planner, whose random "
+                        f"draws differ from this one's (version {pl.version}); finish it with the dare-jax "
+                        f"that started it, or start a new corpus")
     writer = CorpusWriter(out, cfg, meta, shard_episodes, resume=True)
     todo = np.array([e for e in rng if e not in writer.done_episodes], np.int64)
     if takeover:

@@ -139,18 +139,11 @@ def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int =
     through ``batch`` slots (``planners.rollout.stream``: a slot takes the next episode as
     its own ends). Both run the same episodes (keys, maps, starts; no graph records) after
     an untimed compile; ``speedup`` is batched time over streamed time."""
-    from dare_jax.evaluation.harness import episode_keys
     from dare_jax.planners import get_planner
     from dare_jax.planners.rollout import compile_rollout, stream
 
-    cfg = dataclasses.replace(cfg or EnvConfig(), max_steps=max_steps)
-    _, free, start = resolve_maps(maps, cfg)
-    free, start = _tile(free, episodes), _tile(start, episodes)
-    keys = episode_keys(seed, episodes)
+    cfg, setup = _episodes(maps, episodes, max_steps, seed, cfg or EnvConfig())
     planner = get_planner(planner_name, cfg)
-
-    def setup(pos):
-        return keys[pos], jnp.asarray(free[pos]), jnp.asarray(start[pos])
 
     t0 = time.perf_counter()  # compile: every program the stream calls (a start, the steps, a refill)
     for _ in stream(planner, setup, batch + 1, cfg, 1, batch, record_graph=False):
@@ -168,10 +161,7 @@ def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int =
     stream_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    b_steps = 0
-    for a in range(0, pad, batch):
-        st, _ = compiled(*setup(idx[a:a + batch]))
-        b_steps += int(np.asarray(st.steps)[:episodes - a].sum())  # the padding's copies not counted
+    b_steps = _batched_steps(compiled, setup, idx, episodes, batch)
     batched_s = time.perf_counter() - t0
     if b_steps != steps:
         raise RuntimeError(f"the streamed episodes took {steps} steps, the batched ones {b_steps}")
@@ -187,12 +177,30 @@ def _timing(wall_s: float, episodes: int, steps: int) -> dict:
             "s_per_planning_step": round(wall_s / steps, 5)}
 
 
-def _expert_episodes(maps: str, episodes: int, max_steps: int, seed: int, cfg: EnvConfig):
+def _episodes(maps: str, episodes: int, max_steps: int, seed: int, cfg: EnvConfig):
+    """(cfg at the step cap, ``setup(positions) -> (keys, free, start)``) for ``episodes``
+    episodes keyed by ``seed``, taking the maps in turn."""
     from dare_jax.evaluation.harness import episode_keys
 
     cfg = dataclasses.replace(cfg, max_steps=max_steps)
     _, free, start = resolve_maps(maps, cfg)
-    return cfg, episode_keys(seed, episodes), _tile(free, episodes), _tile(start, episodes)
+    free, start = _tile(free, episodes), _tile(start, episodes)
+    keys = episode_keys(seed, episodes)
+
+    def setup(pos):
+        return keys[pos], jnp.asarray(free[pos]), jnp.asarray(start[pos])
+
+    return cfg, setup
+
+
+def _batched_steps(run, setup, order: np.ndarray, n: int, batch: int) -> int:
+    """Run the episodes ``order`` (padded to a multiple of ``batch``) in batches; the steps
+    of its first ``n`` (the padding's copies not counted)."""
+    steps = 0
+    for a in range(0, len(order), batch):
+        st, _ = run(*setup(order[a:a + batch]))
+        steps += int(np.asarray(st.steps)[:n - a].sum())
+    return steps
 
 
 def expert_worker() -> None:
@@ -206,14 +214,10 @@ def expert_worker() -> None:
     from dare_jax.planners.rollout import compile_rollout
 
     a = json.loads(sys.argv[1])
-    cfg, keys, free, start = _expert_episodes(a["maps"], a["episodes"], a["max_steps"], a["seed"],
-                                              EnvConfig(**a["cfg"]))
+    cfg, setup = _episodes(a["maps"], a["episodes"], a["max_steps"], a["seed"], EnvConfig(**a["cfg"]))
     mine = np.arange(a["first"], a["stop"])
     batch = a["batch"]
     pad = np.concatenate([mine, np.full(-len(mine) % batch, mine[-1])])
-
-    def setup(pos):
-        return keys[pos], jnp.asarray(free[pos]), jnp.asarray(start[pos])
 
     t0 = time.perf_counter()
     run = compile_rollout(get_planner("optimal", cfg), *setup(pad[:batch]), cfg, cfg.max_steps)
@@ -222,10 +226,7 @@ def expert_worker() -> None:
     print("ready", flush=True)
     sys.stdin.readline()
     t0 = time.perf_counter()
-    steps = 0
-    for b in range(0, len(pad), batch):
-        st, _ = run(*setup(pad[b:b + batch]))
-        steps += int(np.asarray(st.steps)[:len(mine) - b].sum())  # the padding's copies not counted
+    steps = _batched_steps(run, setup, pad, len(mine), batch)
     print(json.dumps({"episodes": len(mine), "steps": steps, "wall_s": time.perf_counter() - t0,
                       "compile_s": compile_s}), flush=True)
 

@@ -120,32 +120,39 @@ def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid:
     return node, ok & jnp.concatenate(clear, axis=1)
 
 
-def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
-                    cfg: EnvConfig, chunk: int = 32) -> jax.Array:
-    """int32[N]: number of frontier points each valid node observes.
+def fold_observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array, cfg: EnvConfig,
+                      fn, init, chunk: int = 32):
+    """``fn(c, node, sees, acc) -> acc`` over the ``observations`` of chunks of ``chunk``
+    points (chunk c holds points c * chunk ..; ``node, sees [chunk, P]``), from ``init``.
 
-    Points are compacted at the front of the padded list, so the work runs over chunks of
-    ``chunk`` points only as far as the real count (under vmap: the batch's largest).
+    Points are compacted at the front of the padded list, so the work runs over chunks only
+    as far as the real count (under vmap: the batch's largest).
     """
     f = fr.cells.shape[0]
-    chunk = min(chunk, f)
     n_chunks = -(-f // chunk)
     cells = jnp.pad(fr.cells, ((0, n_chunks * chunk - f), (0, 0)))
     mask = jnp.pad(fr.mask, (0, n_chunks * chunk - f))
     used = -(-jnp.minimum(fr.count, f) // chunk)
 
-    def body(carry):
-        c, counts = carry
+    def body(c, acc):
         part = Frontiers(cells=jax.lax.dynamic_slice_in_dim(cells, c * chunk, chunk),
                          mask=jax.lax.dynamic_slice_in_dim(mask, c * chunk, chunk),
                          count=fr.count, overflow=fr.overflow)
         node, sees = observations(belief, part, start, node_valid, cfg)
-        counts = counts.at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
-        return c + 1, counts
+        return fn(c, node, sees, acc)
 
-    _, counts = jax.lax.while_loop(lambda c: c[0] < used, body,
-                                   (jnp.int32(0), jnp.zeros(cfg.n_nodes, jnp.int32)))
-    return counts
+    return jax.lax.fori_loop(0, used, body, init)
+
+
+def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
+                    cfg: EnvConfig, chunk: int = 32) -> jax.Array:
+    """int32[N]: number of frontier points each valid node observes (``fold_observations``)."""
+
+    def add(c, node, sees, counts):
+        return counts.at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+
+    return fold_observations(belief, fr, start, node_valid, cfg, add, jnp.zeros(cfg.n_nodes, jnp.int32),
+                             min(chunk, fr.cells.shape[0]))
 
 
 def utility(counts: jax.Array, visited: jax.Array, cfg: EnvConfig) -> jax.Array:

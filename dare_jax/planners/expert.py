@@ -42,7 +42,7 @@ from dare_jax.core.cells import FREE, OCCUPIED
 from dare_jax.core.config import EnvConfig
 from dare_jax.graph import lattice
 from dare_jax.graph.graph import INF, edge_table
-from dare_jax.graph.utility import observations
+from dare_jax.graph.utility import fold_observations, observations
 from dare_jax.planners import register
 from dare_jax.planners.base import Planner
 from dare_jax.planners.classic import nearest_act
@@ -246,28 +246,20 @@ def node_targets(prep: MapPrep, state, cfg: EnvConfig) -> tuple[jax.Array, jax.A
 
 
 def belief_bits(state, cfg: EnvConfig) -> jax.Array:
-    """uint32[N, Fb / 32]: node n observes belief frontier point f (bit f). The points are
-    compacted at the front of their padded list, so only the words up to the real count are
-    computed, 32 points (one word) at a time; a node is at most once among a point's
-    observers, so adding each observer's bit sets it."""
+    """uint32[N, Fb / 32]: node n observes belief frontier point f (bit f), computed a word
+    (32 points) at a time up to the real count (``fold_observations``); a node is at most
+    once among a point's observers, so adding each observer's bit sets it."""
     g = state.graph
-    fr = g.frontiers
-    fb = fr.cells.shape[0]
-    words = -(-fb // 32)
-    cells = jnp.pad(fr.cells, ((0, 32 * words - fb), (0, 0)))
-    mask = jnp.pad(fr.mask, (0, 32 * words - fb))
+    words = -(-g.frontiers.cells.shape[0] // 32)
     bit = jnp.uint32(1) << jnp.arange(32, dtype=jnp.uint32)
 
-    def word(c, out):
-        part = Frontiers(cells=jax.lax.dynamic_slice_in_dim(cells, 32 * c, 32),
-                         mask=jax.lax.dynamic_slice_in_dim(mask, 32 * c, 32), count=fr.count, overflow=fr.overflow)
-        node, sees = observations(state.belief, part, state.start, g.valid, cfg)  # [32, P]
+    def word(c, node, sees, out):  # node, sees [32, P]
         col = jnp.zeros(cfg.n_nodes, jnp.uint32).at[node.reshape(-1)].add(
             jnp.where(sees, bit[:, None], jnp.uint32(0)).reshape(-1))
         return jax.lax.dynamic_update_slice_in_dim(out, col[:, None], c, 1)
 
-    used = (jnp.minimum(fr.count, fb) + 31) // 32
-    return jax.lax.fori_loop(0, used, word, jnp.zeros((cfg.n_nodes, words), jnp.uint32))
+    return fold_observations(state.belief, g.frontiers, state.start, g.valid, cfg, word,
+                             jnp.zeros((cfg.n_nodes, words), jnp.uint32), 32)
 
 
 def viewpoint_tour(apsp: jax.Array, robot: jax.Array, chosen: jax.Array, max_viewpoints: int, iters: int,
