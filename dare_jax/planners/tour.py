@@ -118,14 +118,14 @@ def improve(tour: jax.Array, count: jax.Array, m: jax.Array, max_iters: int = 64
         return best(delta, lambda k, bi, bj: jnp.where((pos >= bi) & (pos <= bj), bi + bj - pos, pos)
                     .astype(jnp.float32))
 
-    def or_opt(p, p_t, p_next, leg, seg):
+    def or_opt(p, p_t, p_next, leg, leg_in, seg):
         # move the segment t[i .. e] (e = i + seg - 1) between t[j] and t[j + 1]
         e = i + seg - 1
         ok = (i >= 1) & (e <= count) & ((j < i - 1) | (j > e)) & (j <= count) & (j >= 0)
         pe = jnp.clip(pos + seg - 1, 0, n - 1)
         pq = jnp.clip(pos + seg, 0, n - 1)
         # q = t[e + 1] may be the sentinel; if j == count the insertion is before the sentinel
-        removed = (p[prv, pos] + p[pe, pq] - p[prv, pq])[:, None]
+        removed = (leg_in + p[pe, pq] - p[prv, pq])[:, None]
         fwd = p_t + _shifted(p_next, seg - 1, 0) - leg[None, :]  # m[t[j], t[i]] + m[t[e], t[j+1]] - m[t[j], t[j+1]]
         rev = _shifted(p_t, seg - 1, 0) + p_next - leg[None, :]  # m[t[j], t[e]] + m[t[i], t[j+1]] - ...
         d_f = jnp.where(ok, fwd - removed, jnp.inf)
@@ -147,7 +147,7 @@ def improve(tour: jax.Array, count: jax.Array, m: jax.Array, max_iters: int = 64
         p_t = p.T
         leg = p[pos, nxt]  # (t[x], t[x + 1])
         leg_in = p[prv, pos]  # (t[x - 1], t[x])
-        cands = [two_opt(p, p_next, leg, leg_in)] + [or_opt(p, p_t, p_next, leg, s) for s in (1, 2, 3)]
+        cands = [two_opt(p, p_next, leg, leg_in)] + [or_opt(p, p_t, p_next, leg, leg_in, s) for s in (1, 2, 3)]
         deltas = jnp.stack([c[0] for c in cands])
         keys = jnp.stack([c[1] for c in cands])
         b = jnp.argmin(deltas)
