@@ -275,12 +275,32 @@ def test_step_refuses_non_edge_target():
     assert bool(ok) and int(new.node) == hop and int(new.refused) == int(state.refused)
 
 
+def test_bit_rows_shift_pack_unpack():
+    """The edge table's bit-row helpers against NumPy, over one- and three-word rows and
+    shifts of either sign, within a word and across words."""
+    from dare_jax.graph.graph import _pack_bits, _shift_bits, _unpack_bits
+    rng = np.random.default_rng(1)
+    for m in (5, 25, 32, 70):
+        bits = rng.random((3, m)) < 0.5
+        words = _pack_bits(jnp.asarray(bits))
+        np.testing.assert_array_equal(np.asarray(_unpack_bits(words, m)), bits)
+        for a in (-40, -33, -32, -31, -3, -1, 0, 1, 2, 31, 32, 33, 40):
+            want = np.zeros_like(bits)
+            for j in range(m):
+                if 0 <= j + a < m:
+                    want[:, j] = bits[:, j + a]
+            got = np.asarray(_unpack_bits(_shift_bits(words, a), m))
+            np.testing.assert_array_equal(got, want, err_msg=f"m={m} a={a}")
+
+
 def test_graph_parity_random_beliefs():
     """Arbitrary beliefs (not produced by the sensor): unknown and occupied speckle, map
     sizes that are not multiples of the lattice, starts anywhere, random visited sets."""
     rng = np.random.default_rng(0)
     cfgs = [small_config(map_h=57, map_w=63),
-            small_config(node_resolution=2.0, map_h=41, map_w=70, max_frontiers=16)]
+            small_config(node_resolution=2.0, map_h=41, map_w=70, max_frontiers=16),
+            # a lattice row of 35 columns: the edge bit rows take two words
+            small_config(node_resolution=2.0, map_h=23, map_w=171, max_frontiers=32)]
     for cfg in cfgs:
         build = jitted(cfg)[2]
         for t in range(8):
