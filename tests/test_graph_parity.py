@@ -278,18 +278,18 @@ def test_step_refuses_non_edge_target():
 def test_bit_rows_shift_pack_unpack():
     """The edge table's bit-row helpers against NumPy, over one- and three-word rows and
     shifts of either sign, within a word and across words."""
-    from dare_jax.graph.graph import _pack_bits, _shift_bits, _unpack_bits
+    from dare_jax.belief.bitrows import pack_bits, shift_bits, unpack_bits
     rng = np.random.default_rng(1)
     for m in (5, 25, 32, 70):
         bits = rng.random((3, m)) < 0.5
-        words = _pack_bits(jnp.asarray(bits))
-        np.testing.assert_array_equal(np.asarray(_unpack_bits(words, m)), bits)
+        words = pack_bits(jnp.asarray(bits))
+        np.testing.assert_array_equal(np.asarray(unpack_bits(words, m)), bits)
         for a in (-40, -33, -32, -31, -3, -1, 0, 1, 2, 31, 32, 33, 40):
             want = np.zeros_like(bits)
             for j in range(m):
                 if 0 <= j + a < m:
                     want[:, j] = bits[:, j + a]
-            got = np.asarray(_unpack_bits(_shift_bits(words, a), m))
+            got = np.asarray(unpack_bits(shift_bits(words, a), m))
             np.testing.assert_array_equal(got, want, err_msg=f"m={m} a={a}")
 
 

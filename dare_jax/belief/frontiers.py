@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dare_jax.belief.bitrows import WORD, phase_words, row_mask, shift_bits
 from dare_jax.belief.types import Frontiers
 from dare_jax.core.cells import FREE, UNKNOWN
 from dare_jax.core.config import EnvConfig
@@ -40,26 +41,61 @@ def _inner_rank(v: int) -> np.ndarray:
     return rank
 
 
+@functools.lru_cache(maxsize=None)
+def _rank_order(v: int) -> tuple[int, ...]:
+    """In-voxel offsets (row-major flat index) from the lowest rank to the highest."""
+    return tuple(np.argsort(_inner_rank(v)).tolist())
+
+
 def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
-    """Down-sample a frontier mask bool[H, W] to padded points, voxels aligned to ``start``."""
+    """Down-sample a frontier mask bool[H, W] to padded points, voxels aligned to ``start``.
+
+    Works on packed bit rows (``dare_jax.belief.bitrows``): a word holds one in-voxel column
+    of up to 32 voxels of a voxel row, so choosing every voxel's point and listing the
+    voxels that have one are a few hundred word operations instead of a pass with a
+    gather or scatter per cell.
+    """
     v = cfg.voxel_cells
     h, w = front.shape
     vh, vw = cfg.voxels_h, cfg.voxels_w
-    # Place the map in a padded canvas so voxel boundaries fall on multiples of v.
+    n_words = -(-vw // WORD)
+    # The canvas of voxels: canvas cell (X, Y) is map cell (X - px, Y - py), voxel boundaries on multiples of v.
     px = (v - start[0] % v) % v
     py = (v - start[1] % v) % v
-    canvas = jnp.zeros((vh * v, vw * v), jnp.bool_)
-    canvas = jax.lax.dynamic_update_slice(canvas, front, (py, px))
-    blocks = canvas.reshape(vh, v, vw, v).transpose(0, 2, 1, 3).reshape(vh, vw, v * v)
-    rank = jnp.asarray(_inner_rank(v))
-    key = jnp.where(blocks, rank, v * v)
-    inner = jnp.argmin(key, axis=-1)  # chosen in-voxel offset
-    has = blocks.any(axis=-1)
-    count = has.sum()
-    (flat,) = jnp.nonzero(has.reshape(-1), size=cfg.max_frontiers, fill_value=0)
-    mask = jnp.arange(cfg.max_frontiers) < count
-    vy, vx = jnp.divmod(flat, vw)
-    iy, ix = jnp.divmod(inner.reshape(-1)[flat], v)
+    base = phase_words(front, v, -(-w // v))  # [y, rx, words]: bit J <- x = v J + rx
+    base = jnp.pad(base, ((0, 0), (0, 0), (0, n_words - base.shape[-1])))
+    # canvas column v vx + ix is map column v vx + t, t = ix - px: phase t, voxel bit vx, for t >= 0;
+    # phase t + v, bit vx - 1, for t < 0. ext column t + v holds phase t.
+    ext = jnp.concatenate([shift_bits(base, -1), base], axis=1)  # [y, 2 v, words]
+    ext = jnp.pad(ext, ((v, vh * v + v - h), (0, 0), (0, 0)))  # row y at v + y
+    q = jax.lax.dynamic_slice(ext, (v - py, v - px, 0), (vh * v, v, n_words))  # [Y, ix, words]: bit vx
+    q = q.reshape(vh, v, v, n_words)  # [vy, iy, ix, words]
+    # each voxel's point: its frontier cell of lowest rank
+    n_code = max(1, (v * v - 1).bit_length())
+    left = jnp.full((vh, n_words), np.uint32(0xFFFFFFFF))
+    code = [jnp.zeros((vh, n_words), jnp.uint32) for _ in range(n_code)]
+    for p in _rank_order(v):
+        hit = q[:, p // v, p % v]
+        first = hit & left
+        left = left & ~hit
+        code = [c | first if (p >> b) & 1 else c for b, c in enumerate(code)]
+    has = ~left & row_mask(vw)
+    # list the voxels that have a point, row-major: the i-th set bit of the words in order
+    flat_has = has.reshape(-1)
+    counts = jax.lax.population_count(flat_has).astype(jnp.int32)
+    upto = jnp.cumsum(counts)  # set bits in words 0..n
+    count = upto[-1]
+    slot = jnp.arange(cfg.max_frontiers, dtype=jnp.int32)
+    word = jnp.sum(upto[None, :] <= slot[:, None], axis=1)  # word holding the slot-th set bit
+    word_c = jnp.minimum(word, flat_has.shape[0] - 1)
+    nth = slot - (upto[word_c] - counts[word_c])  # its rank among the word's set bits
+    bits = (flat_has[word_c][:, None] >> jnp.arange(WORD, dtype=jnp.uint32)) & np.uint32(1)
+    bit = jnp.sum(jnp.cumsum(bits.astype(jnp.int32), axis=1) <= nth[:, None], axis=1)
+    bit_c = jnp.minimum(bit, WORD - 1).astype(jnp.uint32)
+    inner = sum((((c.reshape(-1)[word_c] >> bit_c) & np.uint32(1)).astype(jnp.int32) << b) for b, c in enumerate(code))
+    vy, vx = word_c // n_words, (word_c % n_words) * WORD + bit_c.astype(jnp.int32)
+    iy, ix = jnp.divmod(inner, v)
+    mask = slot < count
     cx = vx * v + ix - px
     cy = vy * v + iy - py
     cells = jnp.where(mask[:, None], jnp.stack([cx, cy], -1), 0).astype(jnp.int32)

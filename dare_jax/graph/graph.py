@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from dare_jax.belief.bitrows import WORD, pack_bits, phase_words, row_mask, shift_bits, unpack_bits
 from dare_jax.belief.frontiers import frontiers as find_frontiers
 from dare_jax.belief.types import Frontiers
 from dare_jax.core.cells import FREE
@@ -35,46 +36,6 @@ class Graph:
     frontiers: Frontiers
 
 
-WORD = 32  # bits in one word of a lattice row: bit j % 32 of word j // 32 is lattice column j
-
-
-def _shift_bits(words: jax.Array, a: int) -> jax.Array:
-    """Rows of bits ``uint32[..., n]``: bit j of the result is bit j + a of ``words`` (0 where
-    that falls outside the row). ``a`` is static, of either sign."""
-    if a == 0:
-        return words
-    n = words.shape[-1]
-    q, r = divmod(abs(a), WORD)
-    zero = jnp.zeros(words.shape[:-1] + (q + 1,), words.dtype)
-    if a > 0:  # bit j + a -> j
-        w = jnp.concatenate([words, zero], -1)
-        lo, hi = w[..., q:q + n], w[..., q + 1:q + n + 1]
-        return lo if r == 0 else (lo >> np.uint32(r)) | (hi << np.uint32(WORD - r))
-    w = jnp.concatenate([zero, words], -1)  # bit j - |a| -> j
-    lo, hi = w[..., :n], w[..., 1:n + 1]
-    return hi if r == 0 else (hi << np.uint32(r)) | (lo >> np.uint32(WORD - r))
-
-
-def _pack_bits(bits: jax.Array, axis: int = -1) -> jax.Array:
-    """Bits along ``axis`` (m of them) -> uint32 words, ceil(m / 32), as the last axis: bit j
-    in word j // 32. Packing along an axis other than the minor one keeps the loop
-    vectorised over the minor axis (5x faster than moving the axis last first)."""
-    axis = axis % bits.ndim
-    m = bits.shape[axis]
-    words = []
-    for lo in range(0, m, WORD):  # no padding to whole words: a padded reduce is not vectorised
-        part = jax.lax.slice_in_dim(bits, lo, min(lo + WORD, m), axis=axis).astype(jnp.uint32)
-        shifts = jnp.arange(part.shape[axis], dtype=jnp.uint32).reshape((-1,) + (1,) * (bits.ndim - axis - 1))
-        words.append(jnp.sum(part << shifts, axis=axis, dtype=jnp.uint32))
-    return jnp.stack(words, -1)
-
-
-def _unpack_bits(words: jax.Array, m: int) -> jax.Array:
-    """uint32[..., n] -> bool[..., m], the inverse of ``_pack_bits``."""
-    b = (words[..., :, None] >> jnp.arange(WORD, dtype=jnp.uint32)) & np.uint32(1)
-    return b.reshape(words.shape[:-1] + (-1,))[..., :m].astype(jnp.bool_)
-
-
 def los_words(belief: jax.Array, origin: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Line of sight from every lattice node to each of its K neighbours, as bit rows:
     ``uint32[K, lattice_h, ceil(lattice_w / 32)]``, bit j of row i for node (i, j), whose
@@ -94,13 +55,12 @@ def los_words(belief: jax.Array, origin: jax.Array, cfg: EnvConfig) -> jax.Array
     free = belief == FREE
     h, w = free.shape
     # rows[Y, r] will hold the cells (origin_x - pad + k J + r, origin_y - pad + Y) as bit J
-    cols = jnp.pad(free, ((0, 0), (0, (lw + 1) * k - w)))  # x up to origin_x + k lw < (lw + 1) k
-    base = _pack_bits(cols.reshape(h, lw + 1, k), axis=1)  # [y, r, words]: bit J' <- x = k J' + r
+    base = phase_words(free, k, lw + 1)  # [y, r, words]: bit J' <- x = k J' + r (x < k lw + origin_x)
     n_out = -(-(lw + 2 * s + 1) // WORD)
     base = jnp.pad(base, ((0, 0), (0, 0), (0, n_out - base.shape[-1])))
     # x = origin_x - pad + k J + r = k (J - s + c) + t - k c for t = r + origin_x, c = t // k (0 or 1):
     # column t of ext is base column t - k c, its bits moved up by s - c
-    ext = jnp.concatenate([_shift_bits(base, -s), _shift_bits(base, 1 - s)], axis=1)  # [y, 2 k, words]
+    ext = jnp.concatenate([shift_bits(base, -s), shift_bits(base, 1 - s)], axis=1)  # [y, 2 k, words]
     # rows: rows[Y] holds y = origin_y - pad + Y, Y < k (lh + 2 s)
     ext = jnp.pad(ext, ((pad, k * (lh + 2 * s + 1) - h), (0, 0), (0, 0)))
     rows = jax.lax.dynamic_slice(ext, (origin[1], origin[0], 0), (k * (lh + 2 * s), k, n_out))
@@ -109,16 +69,10 @@ def los_words(belief: jax.Array, origin: jax.Array, cfg: EnvConfig) -> jax.Array
         acc = None
         for cx, cy in seg[kk][seg_ok[kk]].tolist():
             y0 = cy + pad
-            term = _shift_bits(rows[y0:y0 + k * lh:k, (cx + pad) % k], (cx + pad) // k)
+            term = shift_bits(rows[y0:y0 + k * lh:k, (cx + pad) % k], (cx + pad) // k)
             acc = term if acc is None else acc & term
         out.append(jnp.full((lh, n_out), np.uint32(0xFFFFFFFF)) if acc is None else acc)
-    return jnp.stack(out)[..., :-(-lw // WORD)] & _row_mask(lw)
-
-
-def _row_mask(m: int) -> np.ndarray:
-    """uint32[ceil(m / 32)]: the bits of columns 0..m-1."""
-    bits = np.arange(-(-m // WORD) * WORD) < m
-    return (bits.reshape(-1, WORD).astype(np.uint64) << np.arange(WORD, dtype=np.uint64)).sum(-1).astype(np.uint32)
+    return jnp.stack(out)[..., :-(-lw // WORD)] & row_mask(lw)
 
 
 def edge_words(belief: jax.Array, origin: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -131,23 +85,23 @@ def edge_words(belief: jax.Array, origin: jax.Array, valid: jax.Array, cfg: EnvC
     """
     kk, lh, lw = cfg.n_neighbours, cfg.lattice_h, cfg.lattice_w
     los = los_words(belief, origin, cfg)
-    v = _pack_bits(valid.reshape(lh, lw))  # [lh, words]
+    v = pack_bits(valid.reshape(lh, lw))  # [lh, words]
     r = cfg.neighbour_radius
 
     def at_neighbour(rows, dj, di):  # rows[i] bit j <- rows[i + di] bit j + dj (0 off the lattice)
         rows = jnp.pad(rows, ((r, r), (0, 0)))[r + di:r + di + lh]
-        return _shift_bits(rows, dj)
+        return shift_bits(rows, dj)
 
     out = []
     for k, (dj, di) in enumerate(lattice.neighbour_offsets(cfg).tolist()):
         rev = at_neighbour(los[kk - 1 - k], dj, di)
         out.append(v & at_neighbour(v, dj, di) & (los[k] | rev))
-    return jnp.stack(out) & _row_mask(lw)
+    return jnp.stack(out) & row_mask(lw)
 
 
 def edge_table(belief: jax.Array, cells: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
     """bool[N, K] undirected edges (``edge_words``) for lattice cells ``cells`` int32[N, 2]."""
-    planes = _unpack_bits(edge_words(belief, cells[0], valid, cfg), cfg.lattice_w)  # [K, lh, lw]
+    planes = unpack_bits(edge_words(belief, cells[0], valid, cfg), cfg.lattice_w)  # [K, lh, lw]
     return planes.reshape(cfg.n_neighbours, cfg.n_nodes).T
 
 
