@@ -228,6 +228,44 @@ def test_padding_invariance_of_utility():
     assert int(g_big.frontiers.count) == int(g.frontiers.count)
 
 
+def test_batched_utility_counts_match_one_map_at_a_time():
+    """Under vmap the utility lists the real points of all maps together (a batching rule);
+    the counts equal those of each map on its own: maps with many, few and no frontier
+    points, an overflowing list, starts on every lattice phase, nested vmap, and an argument
+    that is not batched."""
+    from dare_jax.belief.frontiers import frontiers
+    from dare_jax.graph.utility import observed_counts
+    cfg = small_config(max_frontiers=24)
+    rng = np.random.default_rng(3)
+    beliefs, starts, valids = [], [], []
+    for t in range(8):
+        p_unknown = [0.0, 0.05, 0.2, 0.4, 0.6, 0.3, 1.0, 0.1][t]
+        u = rng.random((cfg.map_h, cfg.map_w))
+        belief = np.where(u < p_unknown, ref.UNKNOWN, np.where(u < p_unknown + 0.05, ref.OCCUPIED, ref.FREE))
+        beliefs.append(belief.astype(np.int8))
+        starts.append([rng.integers(cfg.map_w), rng.integers(cfg.map_h)])
+        valids.append(rng.random(cfg.n_nodes) < 0.8)
+    belief, start, valid = (jnp.asarray(np.array(a)) for a in (beliefs, starts, valids))
+    start = start.astype(jnp.int32)
+    fr = jax.vmap(lambda b, s: frontiers(b, s, cfg))(belief, start)
+    counts = np.asarray(fr.count)
+    assert counts.min() == 0 and counts.max() > cfg.max_frontiers and len(set(counts.tolist())) > 4
+    one = jax.jit(lambda b, f, s, v: observed_counts(b, f, s, v, cfg))
+    want = np.stack([np.asarray(one(belief[i], jax.tree_util.tree_map(lambda x: x[i], fr), start[i], valid[i]))
+                     for i in range(8)])
+    assert want.sum() > 0
+    batched = jax.jit(jax.vmap(lambda b, f, s, v: observed_counts(b, f, s, v, cfg)))
+    np.testing.assert_array_equal(np.asarray(batched(belief, fr, start, valid)), want)
+    nested = jax.jit(jax.vmap(jax.vmap(lambda b, f, s, v: observed_counts(b, f, s, v, cfg))))
+    split = jax.tree_util.tree_map(lambda x: x.reshape((2, 4) + x.shape[1:]), (belief, fr, start, valid))
+    np.testing.assert_array_equal(np.asarray(nested(*split)).reshape(want.shape), want)
+    # one validity mask for all maps (not batched)
+    shared = jax.jit(jax.vmap(lambda b, f, s: observed_counts(b, f, s, valid[0], cfg)))
+    want0 = np.stack([np.asarray(one(belief[i], jax.tree_util.tree_map(lambda x: x[i], fr), start[i], valid[0]))
+                      for i in range(8)])
+    np.testing.assert_array_equal(np.asarray(shared(belief, fr, start)), want0)
+
+
 def test_truncated_frontiers_match_reference():
     """With a tiny padding the utility counts only the first points (voxel row-major)."""
     free = np.ones((60, 60), bool)

@@ -87,6 +87,36 @@ def _flat_tables(cfg: EnvConfig, n_groups: int = 4):
     return node_off, pair_ok, groups
 
 
+def _point_observations(free: jax.Array, base: jax.Array, origin: jax.Array, cells: jax.Array, live: jax.Array,
+                        node_valid: jax.Array, node_base: jax.Array, cfg: EnvConfig):
+    """The stencil test for points ``cells`` int32[F, 2] (``live`` bool[F]), each with its own
+    map: ``free`` is a flat free-cell vector holding a point's map from ``base[f]``, ``origin``
+    int32[F, 2] its lattice origin (start % node_cells), ``node_valid`` a flat vector holding
+    its nodes from ``node_base[f]``. Returns (node int32[F, P] slots of the point's own lattice,
+    sees bool[F, P])."""
+    node_off, pair_ok, groups = _flat_tables(cfg)
+    k = cfg.node_cells
+    ox, oy = origin[:, 0], origin[:, 1]
+    px = cells[:, 0] - ox
+    py = cells[:, 1] - oy
+    cj, rx = jnp.floor_divide(px, k), jnp.mod(px, k)
+    ci, ry = jnp.floor_divide(py, k), jnp.mod(py, k)
+    sub = ry * k + rx  # [F]
+    off = jnp.asarray(node_off)[sub]  # [F, P, 2]
+    nj = cj[:, None] + off[..., 0]
+    ni = ci[:, None] + off[..., 1]
+    on_lat = (nj >= 0) & (nj < cfg.lattice_w) & (ni >= 0) & (ni < cfg.lattice_h)
+    node = jnp.where(on_lat, ni * cfg.lattice_w + nj, 0)
+    ok = jnp.asarray(pair_ok)[sub] & on_lat & live[:, None] & node_valid[node_base[:, None] + node]
+    node_flat = base[:, None] + (oy[:, None] + ni * k) * cfg.map_w + (ox[:, None] + nj * k)  # [F, P]
+    lo, hi = base[:, None, None], base[:, None, None] + cfg.map_h * cfg.map_w - 1
+    clear = []
+    for a, b, flat in groups:
+        idx = node_flat[:, a:b, None] + jnp.asarray(flat)[sub]
+        clear.append(jnp.all(free[jnp.clip(idx, lo, hi)], axis=-1))
+    return node, ok & jnp.concatenate(clear, axis=1)
+
+
 def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
                  cfg: EnvConfig) -> tuple[jax.Array, jax.Array]:
     """Which node observes which frontier point, as a sparse stencil: ``(node int32[F, P],
@@ -96,28 +126,11 @@ def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid:
     cells need no bounds test; padded segment cells point at the node cell itself (free
     for a valid node), so the test is a plain "all free" over the gathered cells.
     """
-    node_off, pair_ok, groups = _flat_tables(cfg)
-    k = cfg.node_cells
-    ox, oy = start[0] % k, start[1] % k
-    px = fr.cells[:, 0] - ox
-    py = fr.cells[:, 1] - oy
-    cj, rx = jnp.floor_divide(px, k), jnp.mod(px, k)
-    ci, ry = jnp.floor_divide(py, k), jnp.mod(py, k)
-    sub = ry * k + rx  # [F]
-    off = jnp.asarray(node_off)[sub]  # [F, P, 2]
-    nj = cj[:, None] + off[..., 0]
-    ni = ci[:, None] + off[..., 1]
-    on_lat = (nj >= 0) & (nj < cfg.lattice_w) & (ni >= 0) & (ni < cfg.lattice_h)
-    node = jnp.where(on_lat, ni * cfg.lattice_w + nj, 0)
-    ok = jnp.asarray(pair_ok)[sub] & on_lat & fr.mask[:, None] & node_valid[node]
-    node_flat = (oy + ni * k) * cfg.map_w + (ox + nj * k)  # [F, P]
-    free = (belief == FREE).reshape(-1)
-    hw = free.shape[0]
-    clear = []
-    for a, b, flat in groups:
-        idx = node_flat[:, a:b, None] + jnp.asarray(flat)[sub]
-        clear.append(jnp.all(free[jnp.clip(idx, 0, hw - 1)], axis=-1))
-    return node, ok & jnp.concatenate(clear, axis=1)
+    f = fr.cells.shape[0]
+    zero = jnp.zeros(f, jnp.int32)
+    origin = jnp.broadcast_to(start % cfg.node_cells, (f, 2))
+    return _point_observations((belief == FREE).reshape(-1), zero, origin, fr.cells, fr.mask,
+                               node_valid, zero, cfg)
 
 
 def fold_observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array, cfg: EnvConfig,
@@ -146,13 +159,60 @@ def fold_observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_v
 
 def observed_counts(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
                     cfg: EnvConfig, chunk: int = 32) -> jax.Array:
-    """int32[N]: number of frontier points each valid node observes (``fold_observations``)."""
+    """int32[N]: number of frontier points each valid node observes.
 
-    def add(c, node, sees, counts):
-        return counts.at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+    One map: the points in chunks of ``chunk`` up to the real count (``fold_observations``).
+    Under ``jax.vmap`` the real points of all the batch's maps are listed together and
+    taken in chunks up to their total (``_batched_counts``): a per-map loop would run every
+    map to the batch's largest count, 2-3x the work at 64 to 4096 maps. Counts are sums of
+    integers, so the order does not change them.
+    """
+    return _counts_fn(cfg, min(chunk, fr.cells.shape[0]))(belief, fr.cells, fr.mask, fr.count, start, node_valid)
 
-    return fold_observations(belief, fr, start, node_valid, cfg, add, jnp.zeros(cfg.n_nodes, jnp.int32),
-                             min(chunk, fr.cells.shape[0]))
+
+@functools.lru_cache(maxsize=None)
+def _counts_fn(cfg: EnvConfig, chunk: int):
+    @jax.custom_batching.custom_vmap
+    def counts(belief, cells, mask, count, start, node_valid):
+        fr = Frontiers(cells=cells, mask=mask, count=count, overflow=count > cells.shape[0])
+
+        def add(c, node, sees, acc):
+            return acc.at[node.reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+
+        return fold_observations(belief, fr, start, node_valid, cfg, add, jnp.zeros(cfg.n_nodes, jnp.int32), chunk)
+
+    @counts.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+        return _batched_counts(*args, cfg=cfg, chunk=chunk), True
+
+    return counts
+
+
+def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfig, chunk: int):
+    """``observed_counts`` of a batch (leading axis B of every argument): the real points of all
+    maps, map after map, in chunks of ``chunk * B`` up to 4096 (the loop's fixed cost is
+    then small against its work)."""
+    bsz, f = mask.shape
+    n = jnp.minimum(count, f).astype(jnp.int32)  # real points of each map, at the front of its list
+    ends = jnp.cumsum(n)
+    total = ends[-1]
+    size = int(min(max(chunk, min(chunk * bsz, 4096)), bsz * f))
+    hw, nn = cfg.map_h * cfg.map_w, cfg.n_nodes
+    free = (belief == FREE).reshape(-1)
+    valid = node_valid.reshape(-1)
+    origin = start % cfg.node_cells
+
+    def body(c, acc):
+        g = c * size + jnp.arange(size, dtype=jnp.int32)
+        env = jnp.minimum(jnp.searchsorted(ends, g, side="right"), bsz - 1).astype(jnp.int32)
+        local = jnp.clip(g - (ends[env] - n[env]), 0, f - 1)
+        node, sees = _point_observations(free, env * hw, origin[env], cells[env, local], g < total,
+                                         valid, env * nn, cfg)
+        return acc.at[(env[:, None] * nn + node).reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+
+    acc = jax.lax.fori_loop(0, (total + size - 1) // size, body, jnp.zeros(bsz * nn, jnp.int32))
+    return acc.reshape(bsz, nn)
 
 
 def utility(counts: jax.Array, visited: jax.Array, cfg: EnvConfig) -> jax.Array:
