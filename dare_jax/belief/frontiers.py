@@ -47,6 +47,19 @@ def _rank_order(v: int) -> tuple[int, ...]:
     return tuple(np.argsort(_inner_rank(v)).tolist())
 
 
+def _nth_set_bit(x: jax.Array, n: jax.Array) -> jax.Array:
+    """uint32 position of the set bit of ``x`` with ``n`` set bits below it (binary search on
+    popcounts; any position in 0..31 when there is none)."""
+    pos = jnp.zeros(x.shape, jnp.uint32)
+    n = n.astype(jnp.int32)
+    for width in (16, 8, 4, 2, 1):
+        c = jax.lax.population_count((x >> pos) & np.uint32((1 << width) - 1)).astype(jnp.int32)
+        up = c <= n
+        n = jnp.where(up, n - c, n)
+        pos = jnp.where(up, pos + np.uint32(width), pos)
+    return pos
+
+
 def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
     """Down-sample a frontier mask bool[H, W] to padded points, voxels aligned to ``start``.
 
@@ -86,14 +99,10 @@ def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
     upto = jnp.cumsum(counts)  # set bits in words 0..n
     count = upto[-1]
     slot = jnp.arange(cfg.max_frontiers, dtype=jnp.int32)
-    word = jnp.sum(upto[None, :] <= slot[:, None], axis=1)  # word holding the slot-th set bit
-    word_c = jnp.minimum(word, flat_has.shape[0] - 1)
-    nth = slot - (upto[word_c] - counts[word_c])  # its rank among the word's set bits
-    bits = (flat_has[word_c][:, None] >> jnp.arange(WORD, dtype=jnp.uint32)) & np.uint32(1)
-    bit = jnp.sum(jnp.cumsum(bits.astype(jnp.int32), axis=1) <= nth[:, None], axis=1)
-    bit_c = jnp.minimum(bit, WORD - 1).astype(jnp.uint32)
-    inner = sum((((c.reshape(-1)[word_c] >> bit_c) & np.uint32(1)).astype(jnp.int32) << b) for b, c in enumerate(code))
-    vy, vx = word_c // n_words, (word_c % n_words) * WORD + bit_c.astype(jnp.int32)
+    word = jnp.minimum(jnp.searchsorted(upto, slot, side="right"), flat_has.shape[0] - 1)  # holds the slot-th set bit
+    bit = _nth_set_bit(flat_has[word], slot - (upto[word] - counts[word]))
+    inner = sum((((c.reshape(-1)[word] >> bit) & np.uint32(1)).astype(jnp.int32) << b) for b, c in enumerate(code))
+    vy, vx = word // n_words, (word % n_words) * WORD + bit.astype(jnp.int32)
     iy, ix = jnp.divmod(inner, v)
     mask = slot < count
     cx = vx * v + ix - px

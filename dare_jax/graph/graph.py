@@ -101,8 +101,16 @@ def edge_words(belief: jax.Array, origin: jax.Array, valid: jax.Array, cfg: EnvC
 
 def edge_table(belief: jax.Array, cells: jax.Array, valid: jax.Array, cfg: EnvConfig) -> jax.Array:
     """bool[N, K] undirected edges (``edge_words``) for lattice cells ``cells`` int32[N, 2]."""
-    planes = unpack_bits(edge_words(belief, cells[0], valid, cfg), cfg.lattice_w)  # [K, lh, lw]
-    return planes.reshape(cfg.n_neighbours, cfg.n_nodes).T
+    return _table_from_words(edge_words(belief, cells[0], valid, cfg), cfg)
+
+
+def _table_from_words(words: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Edge bit rows uint32[K, lh, words] -> bool[N, K], unpacked straight into node-major order
+    (unpacking to [K, N] and transposing moved the whole table twice)."""
+    j = np.arange(cfg.lattice_w)
+    per_node = jnp.moveaxis(words, 0, -1)[:, j // WORD, :]  # [lh, lw, K]: the word holding column j
+    bits = (per_node >> (j % WORD).astype(np.uint32)[None, :, None]) & np.uint32(1)
+    return bits.astype(jnp.bool_).reshape(cfg.n_nodes, cfg.n_neighbours)
 
 
 def _edge_planes(edges: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -146,11 +154,12 @@ def _bellman_ford(planes: jax.Array, dist0: jax.Array, cfg: EnvConfig) -> jax.Ar
     return dist
 
 
-def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig):
-    """Bellman-Ford over the lattice edges: (dist float32[N] metres, pred int32[N])."""
+def shortest_paths(edges: jax.Array, source: jax.Array, cfg: EnvConfig, planes: jax.Array | None = None):
+    """Bellman-Ford over the lattice edges: (dist float32[N] metres, pred int32[N]).
+    ``planes`` (bool[K, lh, lw], the same edges by neighbour slot) saves a transpose when at hand."""
     nbr = jnp.asarray(lattice.neighbour_table(cfg)[0])
     n, shape = cfg.n_nodes, (cfg.lattice_h, cfg.lattice_w)
-    planes = _edge_planes(edges, cfg)
+    planes = _edge_planes(edges, cfg) if planes is None else planes
     dist = _bellman_ford(planes, jnp.full(n, INF).at[source].set(0.0).reshape(shape), cfg)
     # predecessor: the neighbour through which the distance is attained (never the self edge)
     best, k = _relax(dist, planes, cfg, skip_self=True)
@@ -194,10 +203,11 @@ def build_graph(belief: jax.Array, start: jax.Array, robot: jax.Array, visited: 
     cells, inb = lattice.node_cells(start, cfg)
     h, w = belief.shape
     valid = inb & (belief[jnp.clip(cells[:, 1], 0, h - 1), jnp.clip(cells[:, 0], 0, w - 1)] == FREE)
-    edges = edge_table(belief, cells, valid, cfg)
+    words = edge_words(belief, cells[0], valid, cfg)
+    edges = _table_from_words(words, cfg)
     fr = find_frontiers(belief, start, cfg)
     util = node_utility(observed_counts(belief, fr, start, valid, cfg), visited, cfg)
-    dist, pred = shortest_paths(edges, robot, cfg)
+    dist, pred = shortest_paths(edges, robot, cfg, planes=unpack_bits(words, cfg.lattice_w))
     target = nearest_with_utility(dist, util)
     guide = path_mask(pred, target, cfg)
     return Graph(cells=cells, valid=valid, edges=edges, utility=util, dist=dist, pred=pred,

@@ -87,14 +87,16 @@ def _flat_tables(cfg: EnvConfig, n_groups: int = 4):
     return node_off, pair_ok, groups
 
 
-def _point_observations(free: jax.Array, base: jax.Array, origin: jax.Array, cells: jax.Array, live: jax.Array,
-                        node_valid: jax.Array, node_base: jax.Array, cfg: EnvConfig):
-    """The stencil test for points ``cells`` int32[F, 2] (``live`` bool[F]), each with its own
-    map: ``free`` is a flat free-cell vector holding a point's map from ``base[f]``, ``origin``
-    int32[F, 2] its lattice origin (start % node_cells), ``node_valid`` a flat vector holding
-    its nodes from ``node_base[f]``. Returns (node int32[F, P] slots of the point's own lattice,
-    sees bool[F, P])."""
-    node_off, pair_ok, groups = _flat_tables(cfg)
+def _point_pairs(base: jax.Array, origin: jax.Array, cells: jax.Array, live: jax.Array,
+                 node_valid: jax.Array, node_base: jax.Array, cfg: EnvConfig):
+    """The stencil pairs of points ``cells`` int32[F, 2] (``live`` bool[F]), each with its own
+    map: the map's free cells sit in a flat vector from ``base[f]``, ``origin`` int32[F, 2] is
+    its lattice origin (start % node_cells), its node validity sits in a flat vector from
+    ``node_base[f]``. Returns ``(sub int32[F], node int32[F, P], ok bool[F, P],
+    node_flat int32[F, P])``: the point's sub-position, each pair's node slot (of the point's
+    own lattice), whether the pair is a real in-range valid node, and the flat index of the
+    node's cell (add a segment's offsets from ``_flat_tables`` to get its cells)."""
+    node_off, pair_ok, _ = _flat_tables(cfg)
     k = cfg.node_cells
     ox, oy = origin[:, 0], origin[:, 1]
     px = cells[:, 0] - ox
@@ -109,12 +111,21 @@ def _point_observations(free: jax.Array, base: jax.Array, origin: jax.Array, cel
     node = jnp.where(on_lat, ni * cfg.lattice_w + nj, 0)
     ok = jnp.asarray(pair_ok)[sub] & on_lat & live[:, None] & node_valid[node_base[:, None] + node]
     node_flat = base[:, None] + (oy[:, None] + ni * k) * cfg.map_w + (ox[:, None] + nj * k)  # [F, P]
-    lo, hi = base[:, None, None], base[:, None, None] + cfg.map_h * cfg.map_w - 1
-    clear = []
-    for a, b, flat in groups:
-        idx = node_flat[:, a:b, None] + jnp.asarray(flat)[sub]
-        clear.append(jnp.all(free[jnp.clip(idx, lo, hi)], axis=-1))
-    return node, ok & jnp.concatenate(clear, axis=1)
+    return sub, node, ok, node_flat
+
+
+def _clear(free: jax.Array, idx: jax.Array, base: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """All cells ``idx`` [..., L] free (clipped to their map at flat ``base`` [..., 1])."""
+    return jnp.all(free[jnp.clip(idx, base, base + cfg.map_h * cfg.map_w - 1)], axis=-1)
+
+
+@functools.lru_cache(maxsize=None)
+def _padded_table(cfg: EnvConfig) -> np.ndarray:
+    """The groups of ``_flat_tables`` side by side, each padded to the longest segment (a
+    padded cell repeats the node's own cell, which is free for a valid node)."""
+    _, _, groups = _flat_tables(cfg)
+    l_max = max(flat.shape[-1] for _, _, flat in groups)
+    return np.concatenate([np.pad(flat, ((0, 0), (0, 0), (0, l_max - flat.shape[-1]))) for _, _, flat in groups], 1)
 
 
 def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array,
@@ -129,8 +140,11 @@ def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid:
     f = fr.cells.shape[0]
     zero = jnp.zeros(f, jnp.int32)
     origin = jnp.broadcast_to(start % cfg.node_cells, (f, 2))
-    return _point_observations((belief == FREE).reshape(-1), zero, origin, fr.cells, fr.mask,
-                               node_valid, zero, cfg)
+    sub, node, ok, node_flat = _point_pairs(zero, origin, fr.cells, fr.mask, node_valid, zero, cfg)
+    free = (belief == FREE).reshape(-1)
+    clear = [_clear(free, node_flat[:, a:b, None] + jnp.asarray(flat)[sub], zero[:, None, None], cfg)
+             for a, b, flat in _flat_tables(cfg)[2]]
+    return node, ok & jnp.concatenate(clear, axis=1)
 
 
 def fold_observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid: jax.Array, cfg: EnvConfig,
@@ -190,9 +204,13 @@ def _counts_fn(cfg: EnvConfig, chunk: int):
 
 
 def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfig, chunk: int):
-    """``observed_counts`` of a batch (leading axis B of every argument): the real points of all
-    maps, map after map, in chunks of ``chunk * B`` up to 4096 (the loop's fixed cost is
-    then small against its work)."""
+    """``observed_counts`` of a batch (leading axis B of every argument).
+
+    The real points of all maps, map after map, are taken in chunks of ``chunk * B`` (at most
+    4096: the loop's fixed cost is then small against its work). In a chunk, the pairs whose
+    node is valid (about a quarter: the nodes around a frontier point are half unexplored)
+    are listed, segment-length group by group, and only their segments are read.
+    """
     bsz, f = mask.shape
     n = jnp.minimum(count, f).astype(jnp.int32)  # real points of each map, at the front of its list
     ends = jnp.cumsum(n)
@@ -202,14 +220,29 @@ def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfi
     free = (belief == FREE).reshape(-1)
     valid = node_valid.reshape(-1)
     origin = start % cfg.node_cells
+    table = jnp.asarray(_padded_table(cfg))  # [S, P, L]: one padding for all pairs
 
     def body(c, acc):
         g = c * size + jnp.arange(size, dtype=jnp.int32)
         env = jnp.minimum(jnp.searchsorted(ends, g, side="right"), bsz - 1).astype(jnp.int32)
         local = jnp.clip(g - (ends[env] - n[env]), 0, f - 1)
-        node, sees = _point_observations(free, env * hw, origin[env], cells[env, local], g < total,
-                                         valid, env * nn, cfg)
-        return acc.at[(env[:, None] * nn + node).reshape(-1)].add(sees.reshape(-1).astype(jnp.int32))
+        sub, node, ok, node_flat = _point_pairs(env * hw, origin[env], cells[env, local], g < total,
+                                                valid, env * nn, cfg)
+        slot = (env[:, None] * nn + node).reshape(-1)
+        live = ok.reshape(-1)
+        n_live = live.sum()
+        step = min(live.shape[0], 4096)
+        (pairs,) = jnp.nonzero(live, size=-(-live.shape[0] // step) * step, fill_value=0)
+        width = ok.shape[1]
+
+        def part(m, acc):
+            q = jax.lax.dynamic_slice_in_dim(pairs, m * step, step)
+            pt = q // width
+            idx = node_flat.reshape(-1)[q][:, None] + table[sub[pt], q % width]
+            sees = _clear(free, idx, (env * hw)[pt][:, None], cfg) & (m * step + jnp.arange(step) < n_live)
+            return acc.at[slot[q]].add(sees.astype(jnp.int32))
+
+        return jax.lax.fori_loop(0, (n_live + step - 1) // step, part, acc)
 
     acc = jax.lax.fori_loop(0, (total + size - 1) // size, body, jnp.zeros(bsz * nn, jnp.int32))
     return acc.reshape(bsz, nn)
