@@ -145,12 +145,18 @@ def _relax(dist: jax.Array, planes: jax.Array, cfg: EnvConfig, skip_self: bool =
 
 
 def _bellman_ford(planes: jax.Array, dist0: jax.Array, cfg: EnvConfig) -> jax.Array:
-    def relax(carry):
-        dist, _ = carry
-        new = jnp.minimum(dist, _relax(dist, planes, cfg)[0])
-        return new, (new < dist - 1e-4).any()
+    """Relax until no distance falls by more than 1e-4; returns the last sweep's distances.
 
-    dist, _ = jax.lax.while_loop(lambda c: c[1], relax, (dist0, jnp.bool_(True)))
+    The loop carries the last two sweeps and tests them in its condition: a test in the body
+    made XLA compute the sweep twice, once for the carry and once inside the reduction."""
+    def sweep(dist):
+        return jnp.minimum(dist, _relax(dist, planes, cfg)[0])
+
+    def changed(carry):
+        prev, dist = carry
+        return (dist < prev - 1e-4).any()
+
+    _, dist = jax.lax.while_loop(changed, lambda c: (c[1], sweep(c[1])), (dist0, sweep(dist0)))
     return dist
 
 
