@@ -65,3 +65,16 @@ def phase_words(bits: jax.Array, k: int, n_cols: int) -> jax.Array:
     h, w = bits.shape
     cols = jnp.pad(bits, ((0, 0), (0, n_cols * k - w))) if n_cols * k >= w else bits[:, :n_cols * k]
     return pack_bits(cols.reshape(h, n_cols, k), axis=1)
+
+
+def nth_set_bit(x: jax.Array, n: jax.Array) -> jax.Array:
+    """uint32 position of the set bit of ``x`` with ``n`` set bits below it (binary search on
+    popcounts; any position in 0..31 when there is none)."""
+    pos = jnp.zeros(x.shape, jnp.uint32)
+    n = n.astype(jnp.int32)
+    for width in (16, 8, 4, 2, 1):
+        c = jax.lax.population_count((x >> pos) & np.uint32((1 << width) - 1)).astype(jnp.int32)
+        up = c <= n
+        n = jnp.where(up, n - c, n)
+        pos = jnp.where(up, pos + np.uint32(width), pos)
+    return pos

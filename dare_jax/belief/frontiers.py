@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dare_jax.belief.bitrows import WORD, phase_words, row_mask, shift_bits
+from dare_jax.belief.bitrows import WORD, nth_set_bit, phase_words, row_mask, shift_bits
 from dare_jax.belief.types import Frontiers
 from dare_jax.core.cells import FREE, UNKNOWN
 from dare_jax.core.config import EnvConfig
@@ -45,19 +45,6 @@ def _inner_rank(v: int) -> np.ndarray:
 def _rank_order(v: int) -> tuple[int, ...]:
     """In-voxel offsets (row-major flat index) from the lowest rank to the highest."""
     return tuple(np.argsort(_inner_rank(v)).tolist())
-
-
-def _nth_set_bit(x: jax.Array, n: jax.Array) -> jax.Array:
-    """uint32 position of the set bit of ``x`` with ``n`` set bits below it (binary search on
-    popcounts; any position in 0..31 when there is none)."""
-    pos = jnp.zeros(x.shape, jnp.uint32)
-    n = n.astype(jnp.int32)
-    for width in (16, 8, 4, 2, 1):
-        c = jax.lax.population_count((x >> pos) & np.uint32((1 << width) - 1)).astype(jnp.int32)
-        up = c <= n
-        n = jnp.where(up, n - c, n)
-        pos = jnp.where(up, pos + np.uint32(width), pos)
-    return pos
 
 
 def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
@@ -100,7 +87,7 @@ def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
     count = upto[-1]
     slot = jnp.arange(cfg.max_frontiers, dtype=jnp.int32)
     word = jnp.minimum(jnp.searchsorted(upto, slot, side="right"), flat_has.shape[0] - 1)  # holds the slot-th set bit
-    bit = _nth_set_bit(flat_has[word], slot - (upto[word] - counts[word]))
+    bit = nth_set_bit(flat_has[word], slot - (upto[word] - counts[word]))
     inner = sum((((c.reshape(-1)[word] >> bit) & np.uint32(1)).astype(jnp.int32) << b) for b, c in enumerate(code))
     vy, vx = word // n_words, (word % n_words) * WORD + bit.astype(jnp.int32)
     iy, ix = jnp.divmod(inner, v)
