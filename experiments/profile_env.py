@@ -1,10 +1,16 @@
 """Time each kernel of the env step under vmap, from mid-episode states.
 
     python experiments/profile_env.py [--batch 64] [--warmup 30] [--maps generated:512:0] [--seed 0]
+    python experiments/profile_env.py --trace [--top 30]
 
 Prints JSON: milliseconds per environment for the lidar, frontiers, graph edges, utility,
 shortest paths, the whole graph build, and the whole step (Nearest hop + step). Each
 kernel is jitted on its own, so the parts do not add up exactly to the step.
+
+``--trace`` instead records 20 scanned steps (as ``dare-jax bench env`` runs them) with the
+JAX profiler and lists XLA's operations by their summed time: name, calls, output shape and
+the JAX operation they came from. Times are per thread (two threads overlap), so they add
+up to more than the wall time.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ def main():
     ap.add_argument("--maps", default="generated:512:0")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--trace", action="store_true", help="profile the scanned step, operation by operation")
+    ap.add_argument("--top", type=int, default=30, help="operations listed with --trace")
     a = ap.parse_args()
     enable_compilation_cache()
     cfg, b = EnvConfig(), a.batch
@@ -51,6 +59,8 @@ def main():
         return E.step(s, target, cfg)[0]
 
     st = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jax.vmap(one)(s), None), s, None, length=a.warmup)[0])(st)
+    if a.trace:
+        return trace(one, st, a.top)
     robot = jax.vmap(lambda g, n: g.cells[n])(st.graph, st.node)
     fr = jax.vmap(lambda bel, s: frontiers(bel, s, cfg))(st.belief, st.start)
 
@@ -79,6 +89,37 @@ def main():
     print(json.dumps({"batch": b, "warmup_steps": a.warmup, "maps": a.maps, "ms_per_env": out,
                       "mean_frontier_points": float(fr.count.mean()), "mean_nodes": float(g.valid.sum(1).mean()),
                       "device": jax.devices()[0].device_kind}, indent=2))
+
+
+def trace(one, st, top: int) -> None:
+    """Profile 20 scanned steps; print XLA's operations by summed time (JSON)."""
+    import collections
+    import glob
+    import gzip
+    import re
+    import tempfile
+
+    run = jax.jit(lambda s: jax.lax.scan(lambda s, _: (jax.vmap(one)(s), None), s, None, length=20)[0])
+    jax.block_until_ready(run(st))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            jax.block_until_ready(run(st))
+        (path,) = glob.glob(f"{d}/**/perfetto_trace.json.gz", recursive=True)
+        events = json.load(gzip.open(path))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    total, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor")):
+            total[e["name"]] += e.get("dur", 0)
+            calls[e["name"]] += 1
+    hlo = run.lower(st).compile().as_text()
+    rows = []
+    for name, us in total.most_common(top):
+        m = re.search(r"\n\s*%?" + re.escape(name) + r" = (\S+)[^\n]*", hlo)
+        op = re.search(r'op_name="([^"]*)"', m.group(0)) if m else None
+        rows.append({"op": name, "ms": round(us / 1e3, 2), "calls": calls[name],
+                     "shape": m.group(1) if m else None, "from": op.group(1).split("/")[-1] if op else None})
+    print(json.dumps({"batch": st.node.shape[0], "steps": 20, "ops": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ from tests.helpers import TINY
 
 @pytest.mark.slow  # two compiles of the env step, ~45 s
 def test_bench_env_reports_every_batch_size():
-    res = bench_env(batch_sizes=(1, 2), steps=2, maps="generated:2:0", cfg=TINY, warmup=2)
+    res = bench_env(batch_sizes=(1, 2), steps=2, maps="generated:2:0", cfg=TINY, warmup=2, repeats=2)
     assert [r["batch"] for r in res["results"]] == [1, 2]
     for r in res["results"]:
         assert r["env_steps_per_s"] > 0 and r["state_bytes_per_env"] > TINY.map_h * TINY.map_w
+        assert len(r["runs_env_steps_per_s"]) == 2 and r["env_steps_per_s"] == max(r["runs_env_steps_per_s"])
         assert r["compile_s"] > 0 and r["run_s"] > 0
         assert r["state_bytes_total"] >= r["batch"] * r["state_bytes_per_env"]
         assert r["step_temp_bytes"] is None or r["step_temp_bytes"] >= 0

@@ -21,11 +21,16 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 def env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
         json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
-        maps: str = "generated:512:0", seed: int = 0) -> None:
-    """Batched env step (sensor + frontiers + graph + observation) throughput."""
+        maps: str = "generated:512:0", seed: int = 0, repeats: int = 3) -> None:
+    """Batched env step (sensor + frontiers + graph + observation) throughput.
+
+    Args:
+        repeats: timed runs of the same steps at each batch size; the fastest is the headline
+            (a shared machine's noise only ever slows a run), all are listed.
+    """
     from dare_jax.evaluation.bench import bench_env as run
 
-    res = run(batch_sizes=batch, steps=steps, maps=maps, seed=seed)
+    res = run(batch_sizes=batch, steps=steps, maps=maps, seed=seed, repeats=repeats)
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 

@@ -63,7 +63,7 @@ RANGES: dict[str, Range] = {
     "sensor_footprint": Range(1, 3), "gif_limit": OFFSET,
     # batching and work
     "batch": Range(1, 65_536), "n_envs": Range(1, 65_536), "workers": Range(1, 256),
-    "shard_episodes": COUNT, "calls": COUNT, "iters": COUNT, "pre_iters": OFFSET,
+    "shard_episodes": COUNT, "calls": COUNT, "iters": COUNT, "pre_iters": OFFSET, "repeats": Range(1, 100),
     # randomness
     "seed": Range(0, INT32_MAX),
     # training

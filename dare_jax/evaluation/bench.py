@@ -39,7 +39,7 @@ def _memory(compiled) -> dict:
 
 
 def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:512:0",
-              seed: int = 0, cfg: EnvConfig | None = None, warmup: int = 30) -> dict:
+              seed: int = 0, cfg: EnvConfig | None = None, warmup: int = 30, repeats: int = 3) -> dict:
     """Throughput of the full env step: Nearest action, hop, lidar, frontiers, graph
     (edges, utility, shortest paths, guidepost) and the DARE observation.
 
@@ -76,14 +76,17 @@ def bench_env(batch_sizes=(1, 64, 512), steps: int = 20, maps: str = "generated:
         for _ in range(max(0, warmup) // steps):  # advance to mid-episode states
             states, _ = compiled(states)
         jax.block_until_ready(compiled(states))  # warm
-        t0 = time.perf_counter()
-        out = compiled(states)
-        jax.block_until_ready(out)
-        dt = time.perf_counter() - t0
+        runs = []
+        for _ in range(max(1, repeats)):  # the same steps from the same states each time
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(states))
+            runs.append(time.perf_counter() - t0)
+        dt = min(runs)
         mem = _memory(compiled)
         rows.append({
             "batch": b,
             "env_steps_per_s": round(b * steps / dt, 1),
+            "runs_env_steps_per_s": [round(b * steps / r, 1) for r in runs],
             "ms_per_batch_step": round(1000 * dt / steps, 3),
             "compile_s": round(compile_s, 2),
             "run_s": round(dt, 3),
