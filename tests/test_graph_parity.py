@@ -266,6 +266,17 @@ def test_batched_utility_counts_match_one_map_at_a_time():
     np.testing.assert_array_equal(np.asarray(shared(belief, fr, start)), want0)
 
 
+def test_pair_compaction_is_nonzero():
+    """The utility's list of live pairs equals ``jnp.nonzero`` (none, some, all live)."""
+    from dare_jax.graph.utility import _compact
+    rng = np.random.default_rng(0)
+    for s, p, frac in [(300, 52, 0.27), (7, 52, 0.0), (5, 52, 1.0), (40, 13, 0.5)]:
+        ok = jnp.asarray(rng.random((s, p)) < frac)
+        size = -(-(s * p) // 512) * 512
+        np.testing.assert_array_equal(np.asarray(jax.jit(_compact, static_argnums=1)(ok, size)),
+                                      np.asarray(jnp.nonzero(ok.reshape(-1), size=size, fill_value=0)[0]))
+
+
 def test_truncated_frontiers_match_reference():
     """With a tiny padding the utility counts only the first points (voxel row-major)."""
     free = np.ones((60, 60), bool)

@@ -203,6 +203,22 @@ def _counts_fn(cfg: EnvConfig, chunk: int):
     return counts
 
 
+def _compact(ok: jax.Array, size: int) -> jax.Array:
+    """int32[size]: the flat indices of the True entries of ``ok`` bool[S, P], in order, then 0s:
+    ``jnp.nonzero(ok.reshape(-1), size=size, fill_value=0)``. The ranks within a row come from
+    a matrix product with a triangle of ones (exact in float32 for P < 2^24) and only the
+    row totals go through a cumulative sum: XLA's CPU cumulative sum over all S x P entries
+    took as long as the segment reads it saved."""
+    s, p = ok.shape
+    x = ok.astype(jnp.float32)
+    within = (x @ jnp.asarray(np.triu(np.ones((p, p), np.float32)))).astype(jnp.int32)  # live pairs up to j
+    rows = within[:, -1]
+    before = jnp.cumsum(rows) - rows
+    rank = jnp.where(ok, before[:, None] + within - 1, size)  # out of range: dropped
+    flat = jnp.arange(s * p, dtype=jnp.int32).reshape(s, p)
+    return jnp.zeros(size, jnp.int32).at[rank.reshape(-1)].set(flat.reshape(-1), mode="drop", unique_indices=True)
+
+
 def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfig, chunk: int):
     """``observed_counts`` of a batch (leading axis B of every argument).
 
@@ -232,7 +248,7 @@ def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfi
         live = ok.reshape(-1)
         n_live = live.sum()
         step = min(live.shape[0], 4096)
-        (pairs,) = jnp.nonzero(live, size=-(-live.shape[0] // step) * step, fill_value=0)
+        pairs = _compact(ok, -(-live.shape[0] // step) * step)
         width = ok.shape[1]
 
         def part(m, acc):
