@@ -35,14 +35,14 @@ from dare_jax.core.lines import ray_table
 
 
 @functools.lru_cache(maxsize=None)
-def window_tables(n_rays: int, radius_cells: int, footprint: int):
+def window_tables(n_rays: int, radius_cells: int, footprint: int, n_groups: int = 4):
     """Static tables of the windowed lidar (NumPy):
 
     - ``half``: window half-size (longest ray offset + footprint // 2), S = 2 half + 1;
-    - ``ray_idx int32[R, L]``: flat window index of each ray cell (0 on padding);
-    - ``ray_ok bool[R, L]``;
-    - ``groups``: list of ``int32[n_m, m]``: for the cells reached along m distinct paths,
-      the flat (r * L + i) ray positions of one representative per path;
+    - ``ray_groups``: ``int32[n_g, L_g]`` per group of rays (sorted by length): the flat
+      window index of each ray cell, padded with 0 past the ray's end;
+    - ``reps``: per m, ``(ray int32[n_m, m], pos int32[n_m, m])``: for the cells reached along
+      m distinct paths, one representative per path: its ray (in length order) and position;
     - ``slot int32[S * S]``: where each window cell's answer lies in the concatenated group
       results (the number of such cells, a False sentinel, when no ray reaches it).
     """
@@ -72,26 +72,40 @@ def window_tables(n_rays: int, radius_cells: int, footprint: int):
         order.extend(by_m[m])
     slot = np.full(s * s, len(order), np.int32)
     slot[np.array(order)] = np.arange(len(order))
-    return half, ray_idx, ok, tuple(groups), slot
+    # rays sorted by length, in groups each padded to its longest ray (the first occupied cell
+    # is a min-reduce over the padded positions: 10% fewer reads than one padding for all)
+    length = ok.sum(1)
+    by_length = np.argsort(length, kind="stable")
+    rank = np.empty(r_n, np.int32)
+    rank[by_length] = np.arange(r_n)
+    bounds = np.linspace(0, r_n, n_groups + 1).round().astype(int)
+    ray_groups = tuple(ray_idx[by_length[a:b], :max(1, int(length[by_length[a:b]].max()))]
+                       for a, b in zip(bounds[:-1], bounds[1:]) if b > a)
+    reps = tuple((rank[g // l_n], (g % l_n).astype(np.int32)) for g in groups)
+    return half, ray_groups, reps, slot
 
 
 def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
     """bool[H, W]: cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``."""
-    half, ray_idx, ok, groups, slot = window_tables(cfg.n_rays, cfg.sensor_cells, cfg.sensor_footprint)
+    half, ray_groups, reps, slot = window_tables(cfg.n_rays, cfg.sensor_cells, cfg.sensor_footprint)
     s = 2 * half + 1
     h, w = free_gt.shape
     ys = robot_cell[1] - half + jnp.arange(s)
     xs = robot_cell[0] - half + jnp.arange(s)
     on_map = ((ys >= 0) & (ys < h))[:, None] & ((xs >= 0) & (xs < w))[None, :]
     window = free_gt[jnp.clip(ys, 0, h - 1)][:, jnp.clip(xs, 0, w - 1)] & on_map  # off map: occupied
-    occ = ~window.reshape(-1)[jnp.asarray(ray_idx)]  # [R, L]
-    # A cell is reached when no earlier cell of its ray was occupied (the ray stops at the
-    # first occupied cell, which it still reveals). The first occupied position is a plain
-    # min-reduce: a cumsum or argmax here cost 2-4x the whole rest of the lidar on the CPU.
-    pos = jnp.arange(occ.shape[1], dtype=jnp.int32)
-    first = jnp.min(jnp.where(occ, pos, occ.shape[1]), axis=1)
-    reached = (jnp.asarray(ok) & (pos <= first[:, None])).reshape(-1)
-    merged = jnp.concatenate([reached[jnp.asarray(g)].any(axis=1) for g in groups] + [jnp.zeros(1, bool)])
+    # The first occupied position of each ray is a plain min-reduce (a cumsum or argmax here
+    # cost 2-4x the whole rest of the lidar on the CPU). A ray reaches the cells up to it and
+    # stops there, revealing that cell; positions past the ray's end read padding and only
+    # ever make ``first`` later than the ray's last cell.
+    flat = window.reshape(-1)
+    first = []
+    for idx in ray_groups:
+        pos = jnp.arange(idx.shape[1], dtype=jnp.int32)
+        first.append(jnp.min(jnp.where(flat[jnp.asarray(idx)], idx.shape[1], pos), axis=1))
+    first = jnp.concatenate(first)  # rays in length order
+    merged = jnp.concatenate([(jnp.asarray(pos) <= first[jnp.asarray(ray)]).any(axis=1) for ray, pos in reps]
+                             + [jnp.zeros(1, bool)])
     mask = merged[jnp.asarray(slot)].reshape(s, s) & on_map
     if cfg.sensor_footprint == 3:  # the authors' "3x3 aoe sensor to fix discretization error"
         m = jnp.pad(mask, 1)
