@@ -98,11 +98,17 @@ def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> ja
     # cost 2-4x the whole rest of the lidar on the CPU). A ray reaches the cells up to it and
     # stops there, revealing that cell; positions past the ray's end read padding and only
     # ever make ``first`` later than the ray's last cell.
+    # The minimum is written out position by position: as one reduction XLA wrote all the
+    # rays' positions to memory and reduced them in a second pass, the lidar's largest cost
+    # at thousands of environments.
     flat = window.reshape(-1)
     first = []
     for idx in ray_groups:
-        pos = jnp.arange(idx.shape[1], dtype=jnp.int32)
-        first.append(jnp.min(jnp.where(flat[jnp.asarray(idx)], idx.shape[1], pos), axis=1))
+        lg = idx.shape[1]
+        f = jnp.full(idx.shape[0], lg, jnp.int32)
+        for i in range(lg - 1, -1, -1):  # from the far end: the last assignment is the nearest
+            f = jnp.where(flat[jnp.asarray(idx[:, i])], f, i)
+        first.append(f)
     first = jnp.concatenate(first)  # rays in length order
     merged = jnp.concatenate([(jnp.asarray(pos) <= first[jnp.asarray(ray)]).any(axis=1) for ray, pos in reps]
                              + [jnp.zeros(1, bool)])
