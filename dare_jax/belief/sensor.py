@@ -85,8 +85,10 @@ def window_tables(n_rays: int, radius_cells: int, footprint: int, n_groups: int 
     return half, ray_groups, reps, slot
 
 
-def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
-    """bool[H, W]: cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``."""
+def reveal_window(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """The cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``, in the
+    S x S window centred on the robot (window cell (i, j) is map cell robot + (j, i) - half):
+    ``(seen bool[S, S], free bool[S, S])``, both False off the map."""
     half, ray_groups, reps, slot = window_tables(cfg.n_rays, cfg.sensor_cells, cfg.sensor_footprint)
     s = 2 * half + 1
     h, w = free_gt.shape
@@ -117,14 +119,42 @@ def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> ja
         m = jnp.pad(mask, 1)
         mask = functools.reduce(jnp.logical_or, [m[1 + dy:1 + dy + s, 1 + dx:1 + dx + s]
                                                  for dy in (-1, 0, 1) for dx in (-1, 0, 1)]) & on_map
+    return mask, window
+
+
+def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """bool[H, W]: cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``."""
+    seen, _ = reveal_window(free_gt, robot_cell, cfg)
+    half = (seen.shape[0] - 1) // 2
+    h, w = free_gt.shape
     # Window -> map: the window's top-left cell is robot - half, i.e. robot in a map padded by half.
-    canvas = jax.lax.dynamic_update_slice(jnp.zeros((h + 2 * half, w + 2 * half), jnp.bool_), mask,
+    canvas = jax.lax.dynamic_update_slice(jnp.zeros((h + 2 * half, w + 2 * half), jnp.bool_), seen,
                                           (robot_cell[1], robot_cell[0]))
     return canvas[half:half + h, half:half + w]
 
 
 def sense(belief: jax.Array, free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
-    """New belief int8[H, W] after one lidar sweep from ``robot_cell``."""
-    mask = reveal_mask(free_gt, robot_cell, cfg)
-    truth = jnp.where(free_gt, FREE, OCCUPIED).astype(belief.dtype)
-    return jnp.where(mask, truth, belief)
+    """New belief int8[H, W] after one lidar sweep from ``robot_cell``.
+
+    Only the window is read and written: the window is moved inside the map (clamped) and the
+    sweep's cells shifted into it, so a step touches S x S cells of the belief instead of
+    building a map-sized mask (at thousands of environments those map-sized passes were a
+    sixth of the step). A map smaller than the window takes the map-sized mask."""
+    seen, window = reveal_window(free_gt, robot_cell, cfg)
+    n = seen.shape[0]
+    half = (n - 1) // 2
+    h, w = belief.shape
+    if n > h or n > w:
+        truth = jnp.where(free_gt, FREE, OCCUPIED).astype(belief.dtype)
+        return jnp.where(reveal_mask(free_gt, robot_cell, cfg), truth, belief)
+    y0 = jnp.clip(robot_cell[1] - half, 0, h - n)
+    x0 = jnp.clip(robot_cell[0] - half, 0, w - n)
+    # clamped window cell (i, j) is centred window cell (i, j) + (y0, x0) - (robot - half)
+    dy = y0 - (robot_cell[1] - half) + half
+    dx = x0 - (robot_cell[0] - half) + half
+    pad = ((half, half), (half, half))
+    seen = jax.lax.dynamic_slice(jnp.pad(seen, pad), (dy, dx), (n, n))
+    free = jax.lax.dynamic_slice(jnp.pad(window, pad), (dy, dx), (n, n))
+    old = jax.lax.dynamic_slice(belief, (y0, x0), (n, n))
+    new = jnp.where(seen, jnp.where(free, FREE, OCCUPIED).astype(belief.dtype), old)
+    return jax.lax.dynamic_update_slice(belief, new, (y0, x0))
