@@ -90,7 +90,7 @@ def _flat_tables(cfg: EnvConfig, n_groups: int = 4):
 def _point_pairs(base: jax.Array, origin: jax.Array, cells: jax.Array, live: jax.Array,
                  node_valid: jax.Array, node_base: jax.Array, cfg: EnvConfig):
     """The stencil pairs of points ``cells`` int32[F, 2] (``live`` bool[F]), each with its own
-    map: the map's free cells sit in a flat vector from ``base[f]``, ``origin`` int32[F, 2] is
+    map: the map's belief cells sit in a flat vector from ``base[f]``, ``origin`` int32[F, 2] is
     its lattice origin (start % node_cells), its node validity sits in a flat vector from
     ``node_base[f]``. Returns ``(sub int32[F], node int32[F, P], ok bool[F, P],
     node_flat int32[F, P])``: the point's sub-position, each pair's node slot (of the point's
@@ -114,9 +114,11 @@ def _point_pairs(base: jax.Array, origin: jax.Array, cells: jax.Array, live: jax
     return sub, node, ok, node_flat
 
 
-def _clear(free: jax.Array, idx: jax.Array, base: jax.Array, cfg: EnvConfig) -> jax.Array:
-    """All cells ``idx`` [..., L] free (clipped to their map at flat ``base`` [..., 1])."""
-    return jnp.all(free[jnp.clip(idx, base, base + cfg.map_h * cfg.map_w - 1)], axis=-1)
+def _clear(belief: jax.Array, idx: jax.Array, base: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """All cells ``idx`` [..., L] of the flat ``belief`` free (clipped to their map at flat
+    ``base`` [..., 1]). Comparing the gathered cells, not the whole belief first, keeps the
+    comparison in the gather (a boolean copy of thousands of maps cost a few percent of a step)."""
+    return jnp.all(belief[jnp.clip(idx, base, base + cfg.map_h * cfg.map_w - 1)] == FREE, axis=-1)
 
 
 @functools.lru_cache(maxsize=None)
@@ -141,8 +143,8 @@ def observations(belief: jax.Array, fr: Frontiers, start: jax.Array, node_valid:
     zero = jnp.zeros(f, jnp.int32)
     origin = jnp.broadcast_to(start % cfg.node_cells, (f, 2))
     sub, node, ok, node_flat = _point_pairs(zero, origin, fr.cells, fr.mask, node_valid, zero, cfg)
-    free = (belief == FREE).reshape(-1)
-    clear = [_clear(free, node_flat[:, a:b, None] + jnp.asarray(flat)[sub], zero[:, None, None], cfg)
+    flat_belief = belief.reshape(-1)
+    clear = [_clear(flat_belief, node_flat[:, a:b, None] + jnp.asarray(flat)[sub], zero[:, None, None], cfg)
              for a, b, flat in _flat_tables(cfg)[2]]
     return node, ok & jnp.concatenate(clear, axis=1)
 
@@ -233,7 +235,7 @@ def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfi
     total = ends[-1]
     size = int(min(max(chunk, min(chunk * bsz, 4096)), bsz * f))
     hw, nn = cfg.map_h * cfg.map_w, cfg.n_nodes
-    free = (belief == FREE).reshape(-1)
+    flat_belief = belief.reshape(-1)
     valid = node_valid.reshape(-1)
     origin = start % cfg.node_cells
     table = jnp.asarray(_padded_table(cfg))  # [S, P, L]: one padding for all pairs
@@ -255,7 +257,7 @@ def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfi
             q = jax.lax.dynamic_slice_in_dim(pairs, m * step, step)
             pt = q // width
             idx = node_flat.reshape(-1)[q][:, None] + table[sub[pt], q % width]
-            sees = _clear(free, idx, (env * hw)[pt][:, None], cfg) & (m * step + jnp.arange(step) < n_live)
+            sees = _clear(flat_belief, idx, (env * hw)[pt][:, None], cfg) & (m * step + jnp.arange(step) < n_live)
             return acc.at[slot[q]].add(sees.astype(jnp.int32))
 
         return jax.lax.fori_loop(0, (n_live + step - 1) // step, part, acc)
