@@ -21,6 +21,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.env import env as E
@@ -52,7 +53,8 @@ def main():
     cfg, b = EnvConfig(), a.batch
     _, free, start = resolve_maps(a.maps, cfg, limit=b)
     keys = jax.random.split(jax.random.PRNGKey(a.seed), b)
-    st = jax.jit(reset_batch, static_argnums=3)(keys, jnp.asarray(free[:b]), jnp.asarray(start[:b]), cfg)
+    free, start = (np.concatenate([x] * -(-b // x.shape[0]))[:b] for x in (free, start))  # fewer maps than b: repeat them
+    st = jax.jit(reset_batch, static_argnums=3)(keys, jnp.asarray(free), jnp.asarray(start), cfg)
 
     def one(s):
         target, _, _ = NEAREST.act((), s)
