@@ -64,13 +64,19 @@ def los_words(belief: jax.Array, origin: jax.Array, cfg: EnvConfig) -> jax.Array
     # rows: rows[Y] holds y = origin_y - pad + Y, Y < k (lh + 2 s)
     ext = jnp.pad(ext, ((pad, k * (lh + 2 * s + 1) - h), (0, 0), (0, 0)))
     rows = jax.lax.dynamic_slice(ext, (origin[1], origin[0], 0), (k * (lh + 2 * s), k, n_out))
+    shifted = {}  # (column phase, word shift) -> all rows of that phase, shifted once
+
+    def cells_at(cx, cy):  # the cell at offset (cx, cy) from every node, as bit rows [lh, words]
+        r, a = (cx + pad) % k, (cx + pad) // k
+        if (r, a) not in shifted:
+            shifted[r, a] = shift_bits(rows[:, r], a)
+        return shifted[r, a][cy + pad:cy + pad + k * lh:k]
+
     out = []
     for kk in range(seg.shape[0]):
         acc = None
         for cx, cy in seg[kk][seg_ok[kk]].tolist():
-            y0 = cy + pad
-            term = shift_bits(rows[y0:y0 + k * lh:k, (cx + pad) % k], (cx + pad) // k)
-            acc = term if acc is None else acc & term
+            acc = cells_at(cx, cy) if acc is None else acc & cells_at(cx, cy)
         out.append(jnp.full((lh, n_out), np.uint32(0xFFFFFFFF)) if acc is None else acc)
     return jnp.stack(out)[..., :-(-lw // WORD)] & row_mask(lw)
 
