@@ -78,3 +78,23 @@ def nth_set_bit(x: jax.Array, n: jax.Array) -> jax.Array:
         n = jnp.where(up, n - c, n)
         pos = jnp.where(up, pos + np.uint32(width), pos)
     return pos
+
+
+def offset_phase_words(bits: jax.Array, k: int, x0: jax.Array, y0: jax.Array, reach: int,
+                       n_rows: int, n_bits: int) -> jax.Array:
+    """uint32[n_rows, k, ceil(n_bits / 32)]: bit J of word (Y, r) holds ``bits[y0 + Y, x0 + k J + r]``
+    (0 off the grid), for J < n_bits. The offsets are dynamic, within
+    ``-reach k <= x0, y0 <= (1 - reach) k`` (``reach`` static).
+
+    x0 + k J + r = k (J - reach + c) + (t - k c) for t = x0 + reach k + r and c = t // k (0 or 1):
+    the cells of phase r are the grid's phase t - k c moved up by ``reach - c`` bits. Both
+    shifted copies of every phase are built statically, side by side in t, and the window
+    is cut out of them with one ``dynamic_slice`` (under ``vmap`` a gather of a few thousand
+    words, where moving the map itself would be a scatter or gather of every cell)."""
+    h, w = bits.shape
+    base = phase_words(bits, k, -(-w // k))  # [y, r, words]: bit J <- x = k J + r
+    n_words = max(base.shape[-1], -(-n_bits // WORD))
+    base = jnp.pad(base, ((0, 0), (0, 0), (0, n_words - base.shape[-1])))
+    ext = jnp.concatenate([shift_bits(base, -reach), shift_bits(base, 1 - reach)], axis=1)  # [y, 2 k, words]
+    ext = jnp.pad(ext, ((reach * k, max(0, k + n_rows - reach * k - h)), (0, 0), (0, 0)))
+    return jax.lax.dynamic_slice(ext, (y0 + reach * k, x0 + reach * k, 0), (n_rows, k, n_words))

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dare_jax.belief.bitrows import WORD, nth_set_bit, phase_words, row_mask, shift_bits
+from dare_jax.belief.bitrows import WORD, nth_set_bit, offset_phase_words, row_mask
 from dare_jax.belief.types import Frontiers
 from dare_jax.core.cells import FREE, UNKNOWN
 from dare_jax.core.config import EnvConfig
@@ -56,19 +56,12 @@ def downsample(front: jax.Array, start: jax.Array, cfg: EnvConfig) -> Frontiers:
     gather or scatter per cell.
     """
     v = cfg.voxel_cells
-    h, w = front.shape
     vh, vw = cfg.voxels_h, cfg.voxels_w
     n_words = -(-vw // WORD)
     # The canvas of voxels: canvas cell (X, Y) is map cell (X - px, Y - py), voxel boundaries on multiples of v.
     px = (v - start[0] % v) % v
     py = (v - start[1] % v) % v
-    base = phase_words(front, v, -(-w // v))  # [y, rx, words]: bit J <- x = v J + rx
-    base = jnp.pad(base, ((0, 0), (0, 0), (0, n_words - base.shape[-1])))
-    # canvas column v vx + ix is map column v vx + t, t = ix - px: phase t, voxel bit vx, for t >= 0;
-    # phase t + v, bit vx - 1, for t < 0. ext column t + v holds phase t.
-    ext = jnp.concatenate([shift_bits(base, -1), base], axis=1)  # [y, 2 v, words]
-    ext = jnp.pad(ext, ((v, vh * v + v - h), (0, 0), (0, 0)))  # row y at v + y
-    q = jax.lax.dynamic_slice(ext, (v - py, v - px, 0), (vh * v, v, n_words))  # [Y, ix, words]: bit vx
+    q = offset_phase_words(front, v, -px, -py, 1, vh * v, vw)  # [Y, ix, words]: bit vx <- canvas (v vx + ix, Y)
     q = q.reshape(vh, v, v, n_words)  # [vy, iy, ix, words]
     # each voxel's point: its frontier cell of lowest rank
     n_code = max(1, (v * v - 1).bit_length())

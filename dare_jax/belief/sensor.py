@@ -96,13 +96,11 @@ def reveal_window(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> 
     xs = robot_cell[0] - half + jnp.arange(s)
     on_map = ((ys >= 0) & (ys < h))[:, None] & ((xs >= 0) & (xs < w))[None, :]
     window = free_gt[jnp.clip(ys, 0, h - 1)][:, jnp.clip(xs, 0, w - 1)] & on_map  # off map: occupied
-    # The first occupied position of each ray is a plain min-reduce (a cumsum or argmax here
-    # cost 2-4x the whole rest of the lidar on the CPU). A ray reaches the cells up to it and
-    # stops there, revealing that cell; positions past the ray's end read padding and only
-    # ever make ``first`` later than the ray's last cell.
-    # The minimum is written out position by position: as one reduction XLA wrote all the
-    # rays' positions to memory and reduced them in a second pass, the lidar's largest cost
-    # at thousands of environments.
+    # A ray reaches the cells up to its first occupied one and stops there, revealing it;
+    # positions past the ray's end read padding and only ever make ``first`` later than the
+    # ray's last cell. The minimum is written out position by position (a cumsum or argmax
+    # cost 2-4x the rest of the lidar; one min-reduction made XLA store every ray position
+    # and reduce them in a second pass, the largest cost at thousands of environments).
     flat = window.reshape(-1)
     first = []
     for idx in ray_groups:
@@ -122,12 +120,11 @@ def reveal_window(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> 
     return mask, window
 
 
-def reveal_mask(free_gt: jax.Array, robot_cell: jax.Array, cfg: EnvConfig) -> jax.Array:
-    """bool[H, W]: cells the lidar sees from ``robot_cell`` (x, y) on ground truth ``free_gt``."""
-    seen, _ = reveal_window(free_gt, robot_cell, cfg)
+def _window_to_map(seen: jax.Array, robot_cell: jax.Array, shape: tuple[int, int]) -> jax.Array:
+    """The robot-centred window ``seen`` placed in a map-sized mask (False elsewhere)."""
     half = (seen.shape[0] - 1) // 2
-    h, w = free_gt.shape
-    # Window -> map: the window's top-left cell is robot - half, i.e. robot in a map padded by half.
+    h, w = shape
+    # the window's top-left cell is robot - half, i.e. robot in a map padded by half
     canvas = jax.lax.dynamic_update_slice(jnp.zeros((h + 2 * half, w + 2 * half), jnp.bool_), seen,
                                           (robot_cell[1], robot_cell[0]))
     return canvas[half:half + h, half:half + w]
@@ -146,7 +143,7 @@ def sense(belief: jax.Array, free_gt: jax.Array, robot_cell: jax.Array, cfg: Env
     h, w = belief.shape
     if n > h or n > w:
         truth = jnp.where(free_gt, FREE, OCCUPIED).astype(belief.dtype)
-        return jnp.where(reveal_mask(free_gt, robot_cell, cfg), truth, belief)
+        return jnp.where(_window_to_map(seen, robot_cell, (h, w)), truth, belief)
     y0 = jnp.clip(robot_cell[1] - half, 0, h - n)
     x0 = jnp.clip(robot_cell[0] - half, 0, w - n)
     # clamped window cell (i, j) is centred window cell (i, j) + (y0, x0) - (robot - half)

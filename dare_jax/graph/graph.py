@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from dare_jax.belief.bitrows import WORD, pack_bits, phase_words, row_mask, shift_bits, unpack_bits
+from dare_jax.belief.bitrows import WORD, offset_phase_words, pack_bits, row_mask, shift_bits, unpack_bits
 from dare_jax.belief.frontiers import frontiers as find_frontiers
 from dare_jax.belief.types import Frontiers
 from dare_jax.core.cells import FREE
@@ -52,18 +52,10 @@ def los_words(belief: jax.Array, origin: jax.Array, cfg: EnvConfig) -> jax.Array
     k, lh, lw = cfg.node_cells, cfg.lattice_h, cfg.lattice_w
     s = -(-int(np.abs(seg[seg_ok]).max(initial=0)) // k)  # reach of a segment, in lattice steps
     pad = s * k
-    free = belief == FREE
-    h, w = free.shape
-    # rows[Y, r] will hold the cells (origin_x - pad + k J + r, origin_y - pad + Y) as bit J
-    base = phase_words(free, k, lw + 1)  # [y, r, words]: bit J' <- x = k J' + r (x < k lw + origin_x)
-    n_out = -(-(lw + 2 * s + 1) // WORD)
-    base = jnp.pad(base, ((0, 0), (0, 0), (0, n_out - base.shape[-1])))
-    # x = origin_x - pad + k J + r = k (J - s + c) + t - k c for t = r + origin_x, c = t // k (0 or 1):
-    # column t of ext is base column t - k c, its bits moved up by s - c
-    ext = jnp.concatenate([shift_bits(base, -s), shift_bits(base, 1 - s)], axis=1)  # [y, 2 k, words]
-    # rows: rows[Y] holds y = origin_y - pad + Y, Y < k (lh + 2 s)
-    ext = jnp.pad(ext, ((pad, k * (lh + 2 * s + 1) - h), (0, 0), (0, 0)))
-    rows = jax.lax.dynamic_slice(ext, (origin[1], origin[0], 0), (k * (lh + 2 * s), k, n_out))
+    # rows[Y, r] holds the cells (origin_x - pad + k J + r, origin_y - pad + Y) as bit J
+    rows = offset_phase_words(belief == FREE, k, origin[0] - pad, origin[1] - pad, s,
+                              k * (lh + 2 * s), lw + 2 * s + 1)
+    n_out = rows.shape[-1]
     shifted = {}  # (column phase, word shift) -> all rows of that phase, shifted once
 
     def cells_at(cx, cy):  # the cell at offset (cx, cy) from every node, as bit rows [lh, words]

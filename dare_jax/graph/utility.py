@@ -227,7 +227,7 @@ def _batched_counts(belief, cells, mask, count, start, node_valid, cfg: EnvConfi
     The real points of all maps, map after map, are taken in chunks of ``chunk * B`` (at most
     4096: the loop's fixed cost is then small against its work). In a chunk, the pairs whose
     node is valid (about a quarter: the nodes around a frontier point are half unexplored)
-    are listed, segment-length group by group, and only their segments are read.
+    are listed (``_compact``) and only their segments read, all padded to the longest.
     """
     bsz, f = mask.shape
     n = jnp.minimum(count, f).astype(jnp.int32)  # real points of each map, at the front of its list
