@@ -66,23 +66,53 @@ class GraphSettings:
 
 
 class _Segments:
-    """Cell offsets of many segments as one table: row s holds segment s's (dx, dy) offsets,
-    padded to the longest with (0, 0), the segment's base cell (free wherever it is tested)."""
+    """Cell offsets of many segments, split into length classes: row s (segment s's (dx, dy)
+    offsets) belongs to the class of its length, whose table holds every row cut or padded
+    with (0, 0), the segment's base cell (free wherever it is tested), to the class's width.
+    A line of sight gathers only its class's width."""
 
-    def __init__(self, segs: list[list[tuple[int, int]]]):
-        width = max([1, *(len(s) for s in segs)])
-        self.dx = np.zeros((len(segs), width), np.int64)
-        self.dy = np.zeros((len(segs), width), np.int64)
+    def __init__(self, segs: list[list[tuple[int, int]]], classes: int = 1):
+        lengths = np.array([len(seg) for seg in segs], np.int64)
+        width = int(max(1, lengths.max(initial=0)))
+        dx = np.zeros((len(segs), width), np.int64)
+        dy = np.zeros((len(segs), width), np.int64)
         for i, seg in enumerate(segs):
             if seg:
-                self.dx[i, :len(seg)], self.dy[i, :len(seg)] = np.array(seg, np.int64).T
-        self._flat: dict[int, np.ndarray] = {}
+                dx[i, :len(seg)], dy[i, :len(seg)] = np.array(seg, np.int64).T
+        self.widths = _class_widths(lengths, classes)  # ascending
+        self.cls = np.searchsorted(self.widths, lengths).astype(np.int8)  # class of each row
+        self._dx = [np.ascontiguousarray(dx[:, :c]) for c in self.widths]  # [S, width_c]
+        self._dy = [np.ascontiguousarray(dy[:, :c]) for c in self.widths]
+        self._flat: dict[int, list[np.ndarray]] = {}
 
-    def flat(self, w: int) -> np.ndarray:
-        """Flat cell offsets [S, L] in a grid ``w`` cells wide (cached for the last width)."""
+    def flat(self, w: int) -> list[np.ndarray]:
+        """Per class, flat cell offsets [S, width_c] in a grid ``w`` cells wide (cached for the last width)."""
         if w not in self._flat:
-            self._flat = {w: self.dy * w + self.dx}
+            self._flat = {w: [ty * w + tx for tx, ty in zip(self._dx, self._dy)]}
         return self._flat[w]
+
+
+def _class_widths(lengths: np.ndarray, classes: int) -> list[int]:
+    """Widths (ascending) of at most ``classes`` length classes covering ``lengths`` with the
+    fewest padded cells: each row costs its class's width (a dynamic programme over the
+    distinct lengths)."""
+    vals, cnt = np.unique(lengths, return_counts=True)
+    if vals.shape[0] == 0:
+        return [0]
+    m, classes = vals.shape[0], max(1, min(classes, vals.shape[0]))
+    rows = np.concatenate([[0], np.cumsum(cnt)])  # rows[i]: rows shorter than vals[i]
+    # cost[i], widths[i]: lengths vals[0..i] in classes so far, the last of width vals[i]
+    cost = [int(vals[i]) * int(rows[i + 1]) for i in range(m)]
+    widths = [[int(vals[i])] for i in range(m)]
+    for _ in range(1, classes):
+        nxt_cost, nxt_widths = list(cost), list(widths)
+        for i in range(m):
+            for j in range(i):
+                c = cost[j] + int(vals[i]) * int(rows[i + 1] - rows[j + 1])
+                if c < nxt_cost[i]:
+                    nxt_cost[i], nxt_widths[i] = c, widths[j] + [int(vals[i])]
+        cost, widths = nxt_cost, nxt_widths
+    return widths[m - 1]
 
 
 @functools.lru_cache(maxsize=8)
@@ -91,7 +121,8 @@ def static_tables(s: GraphSettings):
     for ``s`` (cached)."""
     r, k = s.neighbour_radius, s.node_cells
     off = action_offsets(np.arange(s.n_neighbours), r).astype(np.int64)  # (dj, di), the action codec's order
-    edge_segs = _Segments([line_cells(0, 0, int(dj) * k, int(di) * k)[:-1] for dj, di in off])
+    # the segments leave out their first cell, the node itself (free), and their last, the end
+    edge_segs = _Segments([line_cells(0, 0, int(dj) * k, int(di) * k)[1:-1] for dj, di in off], classes=5)
     length_m = (np.sqrt((off.astype(np.float64) ** 2).sum(-1)) * k * s.cell_size).astype(np.float32)
     # utility stencil per sub-position (rx, ry) of a point inside its lattice cell: the in-range
     # nodes (dj, di) from the point's lattice cell, and the tested cells relative to the point
@@ -107,9 +138,9 @@ def static_tables(s: GraphSettings):
                     if dx * dx + dy * dy < rng2:
                         pair_dj.append(dj)
                         pair_di.append(di)
-                        segs.append([(cx - dx, cy - dy) for cx, cy in line_cells(0, 0, dx, dy)[:-1]])
+                        segs.append([(cx - dx, cy - dy) for cx, cy in line_cells(0, 0, dx, dy)[1:-1]])
             count.append(len(pair_dj) - first[-1])
-    util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs),
+    util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs, 4),
             "first": np.array(first, np.int64), "count": np.array(count, np.int64)}
     rank = _inner_rank(s.voxel_cells)
     return off, edge_segs, length_m, util, rank
@@ -134,10 +165,26 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Segments, w: int) -> np.ndarray:
     """bool[m]: every cell of segment ``seg[i]`` (offsets from the free flat cell ``base[i]``)
-    is free: one gather of the padded table's rows (the padding tests the base cell)."""
-    cells = table.flat(w)[seg]
-    cells += base[:, None]
-    return np.take(free_flat, cells, mode="clip").all(1)
+    is free: per length class, one gather of the class's table columns (the padding tests
+    the base cell)."""
+    flats = table.flat(w)
+    if len(flats) == 1:
+        cells = flats[0][seg]
+        cells += base[:, None]
+        return np.take(free_flat, cells, mode="clip").all(1)
+    cls = table.cls[seg]
+    order = np.argsort(cls, kind="stable")  # int8: a radix sort
+    ends = np.cumsum(np.bincount(cls, minlength=len(flats)))
+    seg, base = seg[order], base[order]
+    out = np.empty(seg.shape[0], bool)
+    start = 0
+    for flat, end in zip(flats, ends.tolist()):
+        if end > start:
+            cells = flat[seg[start:end]]
+            cells += base[start:end, None]
+            out[order[start:end]] = np.take(free_flat, cells, mode="clip").all(1)
+        start = end
+    return out
 
 
 # ---- connectivity ----------------------------------------------------------------------------
@@ -340,24 +387,32 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
 
 
 def shortest_paths(edge: np.ndarray, nbr: np.ndarray, length_m: np.ndarray, source: int, self_slot: int):
-    """Bellman-Ford in float32 (as ``dare_jax.graph.graph.shortest_paths``): (dist, pred)."""
+    """Bellman-Ford in float32 (as ``dare_jax.graph.graph.shortest_paths``): (dist, pred).
+    Slot-major [K, n] so each sweep's minimum runs over a leading axis; the self slot (length
+    0) keeps every distance, so a sweep's minimum never exceeds the last."""
     n = edge.shape[0]
+    nbr_t = np.ascontiguousarray(nbr.T)
+    step = np.where(edge.T, length_m[:, None], INF).astype(np.float32)  # [K, n]
+    step[self_slot] = 0.0
     dist = np.full(n + 1, INF, np.float32)
     dist[source] = 0.0
-    step = np.where(edge, length_m[None, :], INF).astype(np.float32)
+    tol = np.float32(1e-4)
     while True:
-        cand = np.min(dist[nbr] + step, axis=1)
-        new = np.minimum(dist[:n], cand)
-        improved = (new < dist[:n] - np.float32(1e-4)).any()
+        cand = dist[nbr_t]
+        cand += step
+        new = np.minimum.reduce(cand, axis=0)
+        improved = (new < dist[:n] - tol).any()
         dist[:n] = new
         if not improved:
             break
+    cand = dist[nbr_t]
+    cand += step
+    cand[self_slot] = INF
+    kbest = np.argmin(cand, axis=0)
+    cols = np.arange(n)
+    best = cand[kbest, cols]
     dist = dist[:n].copy()
-    d_all = np.append(dist, INF)
-    cand = np.where(edge, d_all[nbr] + length_m[None, :], INF)
-    cand[:, self_slot] = INF
-    kbest = np.argmin(cand, axis=1)
-    best = cand[np.arange(n), kbest]
-    has = (best <= dist + np.float32(1e-4)) & (dist < INF) & (np.arange(n) != source)
-    pred = np.where(has, nbr[np.arange(n), kbest], -1)
+    has = (best <= dist + tol) & (dist < INF)
+    has[source] = False
+    pred = np.where(has, nbr_t[kbest, cols], -1)
     return dist, pred

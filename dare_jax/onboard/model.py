@@ -215,8 +215,10 @@ class Encoder:
 
     @staticmethod
     def attention_layout(nbr: np.ndarray, edge: np.ndarray, n: int) -> dict:
-        """Edges (row, col) as flat indices into the dense [n, n] score matrix, padded per row
-        to the largest degree D (padding points at the row's self entry and is masked)."""
+        """Edges (row, col) as flat indices into the dense [n, n] score matrix, padded to the
+        largest degree D and laid out slot-major [D, n] (entry (p, r): row r's p-th edge), so
+        the softmax reduces over a leading axis (NumPy reduces a short last axis ~10x slower);
+        padding points at the row's self entry and is masked."""
         rows, slots = np.nonzero(edge)  # row-major: grouped by row
         cols = nbr[rows, slots]
         keep = cols < n
@@ -226,11 +228,11 @@ class Encoder:
             raise ValueError("encoder: every node needs at least its self edge")
         pos = np.arange(rows.shape[0]) - np.repeat(np.cumsum(deg) - deg, deg)
         dmax = int(deg.max())
-        pad = np.repeat((np.arange(n) * (n + 1))[:, None], dmax, 1)  # self entry r * n + r
-        pad[rows, pos] = rows * n + cols
-        bias = np.full((n, dmax), NEG, F32)
-        bias[rows, pos] = 0.0
-        return {"pad": pad, "bias": bias, "flat": rows * n + cols, "at": rows * dmax + pos}
+        pad = np.repeat((np.arange(n) * (n + 1))[None, :], dmax, 0)  # self entry r * n + r
+        pad[pos, rows] = rows * n + cols
+        bias = np.full((dmax, n), NEG, F32)
+        bias[pos, rows] = 0.0
+        return {"pad": pad, "bias": bias, "flat": rows * n + cols, "at": pos * n + rows}
 
     def _neighbour_attention(self, qkv, lp, att):
         n, d, nh = qkv.shape[0], self.d, self.heads
@@ -238,9 +240,9 @@ class Encoder:
         q = qkv[:, :d].reshape(n, nh, dh).transpose(1, 0, 2)
         kt = qkv[:, d:2 * d].reshape(n, nh, dh).transpose(1, 2, 0)
         v = qkv[:, 2 * d:].reshape(n, nh, dh).transpose(1, 0, 2)
-        s = np.take((q @ kt).reshape(nh, n * n), att["pad"], axis=1)  # [H, n, D]
+        s = np.take((q @ kt).reshape(nh, n * n), att["pad"], axis=1)  # [H, D, n]
         s += att["bias"]
-        p = _softmax_rows(s).reshape(nh, -1)
+        p = _softmax_rows(s, axis=1).reshape(nh, -1)
         dense_p = np.zeros((nh, n * n), F32)
         dense_p[:, att["flat"]] = np.take(p, att["at"], axis=1)
         o = (dense_p.reshape(nh, n, n) @ v).transpose(1, 0, 2).reshape(n, d)
