@@ -117,12 +117,21 @@ def _class_widths(lengths: np.ndarray, classes: int) -> list[int]:
 
 @functools.lru_cache(maxsize=8)
 def static_tables(s: GraphSettings):
-    """Neighbour offsets, edge segments, edge lengths (m), the utility stencil and the voxel rank
-    for ``s`` (cached)."""
+    """Neighbour offsets, edge segments (and which slots are tested or mirrored), edge lengths
+    (m), the utility stencil and the voxel rank for ``s`` (cached)."""
     r, k = s.neighbour_radius, s.node_cells
     off = action_offsets(np.arange(s.n_neighbours), r).astype(np.int64)  # (dj, di), the action codec's order
     # the segments leave out their first cell, the node itself (free), and their last, the end
-    edge_segs = _Segments([line_cells(0, 0, int(dj) * k, int(di) * k)[1:-1] for dj, di in off], classes=5)
+    segs = [line_cells(0, 0, int(dj) * k, int(di) * k)[1:-1] for dj, di in off]
+    edge_segs = _Segments(segs, classes=5)
+    # a slot whose segment is the opposite slot's seen from the neighbour (the same cells: a
+    # symmetric line) reads that one's result; the other slots and the self slot are tested
+    kk = off.shape[0]
+    mirrored = np.array([o < kk - 1 - o and
+                         sorted(map(tuple, segs[o])) == sorted((x + int(dj) * k, y + int(di) * k)
+                                                               for x, y in segs[kk - 1 - o])
+                         for o, (dj, di) in enumerate(off)])
+    edge_slots = {"tested": np.flatnonzero(~mirrored), "mirrored": np.flatnonzero(mirrored)}
     length_m = (np.sqrt((off.astype(np.float64) ** 2).sum(-1)) * k * s.cell_size).astype(np.float32)
     # utility stencil per sub-position (rx, ry) of a point inside its lattice cell: the in-range
     # nodes (dj, di) from the point's lattice cell, and the tested cells relative to the point
@@ -141,9 +150,9 @@ def static_tables(s: GraphSettings):
                         segs.append([(cx - dx, cy - dy) for cx, cy in line_cells(0, 0, dx, dy)[1:-1]])
             count.append(len(pair_dj) - first[-1])
     util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs, 4),
-            "first": np.array(first, np.int64), "count": np.array(count, np.int64)}
+            "first": np.array(first, np.int64), "count": np.array(count, np.int64), "reach": reach}
     rank = _inner_rank(s.voxel_cells)
-    return off, edge_segs, length_m, util, rank
+    return off, (edge_segs, edge_slots), length_m, util, rank
 
 
 def _inner_rank(v: int) -> np.ndarray:
@@ -268,7 +277,7 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     the robot has been at (``visit_robot``: its current node counts as visited)."""
     h, w = belief.shape
     k = s.node_cells
-    off, edge_segs, length_m, util_t, rank = static_tables(s)
+    off, (edge_segs, edge_slots), length_m, util_t, rank = static_tables(s)
     kk = off.shape[0]
     ax, ay = int(anchor_cell[0]), int(anchor_cell[1])
     rx, ry = int(robot_cell[0]), int(robot_cell[1])
@@ -305,16 +314,21 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     row_of[il, jl] = np.arange(n)
 
     # neighbour table (compact rows) and line-of-sight edges
-    r = s.neighbour_radius
-    padded = np.full((lh + 2 * r, lw + 2 * r), -1, np.int64)
-    padded[r:r + lh, r:r + lw] = row_of
-    nbr = padded[il[:, None] + r + off[None, :, 1], jl[:, None] + r + off[None, :, 0]]
+    # row_of with a border of -1 wide enough for the neighbour slots and the utility stencil
+    pad = max(s.neighbour_radius, util_t["reach"] + 1)
+    wide = lw + 2 * pad
+    padded = np.full((lh + 2 * pad, wide), -1, np.int64)
+    padded[pad:pad + lh, pad:pad + lw] = row_of
+    nbr = padded[il[:, None] + pad + off[None, :, 1], jl[:, None] + pad + off[None, :, 0]]
     has = nbr >= 0
     nbr = np.where(has, nbr, n)
     node_flat = cells[:, 1] * w + cells[:, 0]
-    pa, pk = np.nonzero(has)
+    tested, mirrored = edge_slots["tested"], edge_slots["mirrored"]
+    pa, pj = np.nonzero(has[:, tested])
+    pk = tested[pj]
     los = np.zeros((n + 1, kk), bool)
     los[pa, pk] = _clear(free_flat, node_flat[pa], pk, edge_segs, w)
+    los[:n, mirrored] = los[nbr[:, mirrored], (kk - 1) - mirrored]  # the neighbour's test of the same cells
     edge = has & (los[:n] | los[nbr, (kk - 1) - np.arange(kk)[None, :]])
 
     # frontiers, down-sampled per voxel aligned to the anchor
@@ -349,12 +363,11 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
         cj, rxp = np.divmod(px - ox, k)
         ci, ryp = np.divmod(py - oy, k)
         sub = ryp * k + rxp
-        pt, within = _expand(util_t["count"][sub])
-        pair = util_t["first"][sub][pt] + within
-        nj = cj[pt] + util_t["dj"][pair]
-        ni = ci[pt] + util_t["di"][pair]
-        on = (nj >= 0) & (nj < lw) & (ni >= 0) & (ni < lh)
-        node = np.where(on, row_of[np.clip(ni, 0, lh - 1), np.clip(nj, 0, lw - 1)], -1)
+        cnt = util_t["count"][sub]
+        pt = np.repeat(np.arange(sub.shape[0]), cnt)
+        pair = np.arange(pt.shape[0]) + np.repeat(util_t["first"][sub] - (np.cumsum(cnt) - cnt), cnt)
+        # the pair's node in the padded row_of (its point's lattice cell is -1 .. lw - 1, lh - 1)
+        node = padded.reshape(-1)[((ci + pad) * wide + cj + pad)[pt] + (util_t["di"] * wide + util_t["dj"])[pair]]
         ok = node >= 0
         pt, pair, node = pt[ok], pair[ok], node[ok]
         seen = _clear(free_flat, (py * w + px)[pt], pair, util_t["segs"], w)
