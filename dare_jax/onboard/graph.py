@@ -69,11 +69,12 @@ class _Segments:
     """Cell offsets of many segments, split into length classes: row s (segment s's (dx, dy)
     offsets) belongs to the class of its length, whose table holds every row cut or padded
     with (0, 0), the segment's base cell (free wherever it is tested), to the class's width.
-    A line of sight gathers only its class's width."""
+    A line of sight gathers only its class's width; widths are whole multiples of 8 cells."""
 
     def __init__(self, segs: list[list[tuple[int, int]]], classes: int = 1):
-        lengths = np.array([len(seg) for seg in segs], np.int64)
-        width = int(max(1, lengths.max(initial=0)))
+        # widths in whole 8-cell words: a row's test is then an AND of 64-bit words
+        lengths = -(-np.array([len(seg) for seg in segs], np.int64) // 8) * 8
+        width = int(max(8, lengths.max(initial=0)))
         dx = np.zeros((len(segs), width), np.int64)
         dy = np.zeros((len(segs), width), np.int64)
         for i, seg in enumerate(segs):
@@ -180,7 +181,7 @@ def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Seg
     if len(flats) == 1:
         cells = flats[0][seg]
         cells += base[:, None]
-        return np.take(free_flat, cells, mode="clip").all(1)
+        return _rows_all(np.take(free_flat, cells, mode="clip"))
     cls = table.cls[seg]
     order = np.argsort(cls, kind="stable")  # int8: a radix sort
     ends = np.cumsum(np.bincount(cls, minlength=len(flats)))
@@ -191,9 +192,24 @@ def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Seg
         if end > start:
             cells = flat[seg[start:end]]
             cells += base[start:end, None]
-            out[order[start:end]] = np.take(free_flat, cells, mode="clip").all(1)
+            out[order[start:end]] = _rows_all(np.take(free_flat, cells, mode="clip"))
         start = end
     return out
+
+
+_ALL_BYTES = np.uint64(0x0101010101010101)  # eight True bytes
+
+
+def _rows_all(b: np.ndarray) -> np.ndarray:
+    """``b.all(1)`` of a C-contiguous bool [m, 8 q]: an AND of its q 64-bit words per row (NumPy's
+    ``all`` over a short last axis is several times slower)."""
+    words = b.view(np.uint64)
+    if words.shape[1] == 0:
+        return np.ones(b.shape[0], bool)
+    acc = words[:, 0].copy()
+    for j in range(1, words.shape[1]):
+        acc &= words[:, j]
+    return acc == _ALL_BYTES
 
 
 # ---- connectivity ----------------------------------------------------------------------------
