@@ -67,30 +67,36 @@ class GraphSettings:
 
 class _Segments:
     """Cell offsets of many segments, split into length classes: row s (segment s's (dx, dy)
-    offsets) belongs to the class of its length, whose table holds every row cut or padded
-    with (0, 0), the segment's base cell (free wherever it is tested), to the class's width.
-    A line of sight gathers only its class's width; widths are whole multiples of 8 cells."""
+    offsets) belongs to the class of its length, whose table holds that class's rows (row
+    ``local[s]``) padded with (0, 0), the segment's base cell (free wherever it is tested), to
+    the class's width. A line of sight gathers only its class's width; widths are whole
+    multiples of 8 cells."""
 
     def __init__(self, segs: list[list[tuple[int, int]]], classes: int = 1):
         # widths in whole 8-cell words: a row's test is then an AND of 64-bit words
         lengths = -(-np.array([len(seg) for seg in segs], np.int64) // 8) * 8
-        width = int(max(8, lengths.max(initial=0)))
-        dx = np.zeros((len(segs), width), np.int64)
-        dy = np.zeros((len(segs), width), np.int64)
-        for i, seg in enumerate(segs):
-            if seg:
-                dx[i, :len(seg)], dy[i, :len(seg)] = np.array(seg, np.int64).T
         self.widths = _class_widths(lengths, classes)  # ascending
         self.cls = np.searchsorted(self.widths, lengths).astype(np.int8)  # class of each row
-        self._dx = [np.ascontiguousarray(dx[:, :c]) for c in self.widths]  # [S, width_c]
-        self._dy = [np.ascontiguousarray(dy[:, :c]) for c in self.widths]
-        self._flat: dict[int, list[np.ndarray]] = {}
+        self.local = np.zeros(len(segs), np.int64)  # row of each segment in its class's table
+        self._dx, self._dy = [], []
+        for c, width in enumerate(self.widths):
+            members = np.flatnonzero(self.cls == c)
+            self.local[members] = np.arange(members.shape[0])
+            dx = np.zeros((members.shape[0], width), np.int64)
+            dy = np.zeros((members.shape[0], width), np.int64)
+            for row, i in enumerate(members.tolist()):
+                if segs[i]:
+                    dx[row, :len(segs[i])], dy[row, :len(segs[i])] = np.array(segs[i], np.int64).T
+            self._dx.append(dx)
+            self._dy.append(dy)
+        self._flat: dict[tuple[int, type], list[np.ndarray]] = {}
 
-    def flat(self, w: int) -> list[np.ndarray]:
-        """Per class, flat cell offsets [S, width_c] in a grid ``w`` cells wide (cached for the last width)."""
-        if w not in self._flat:
-            self._flat = {w: [ty * w + tx for tx, ty in zip(self._dx, self._dy)]}
-        return self._flat[w]
+    def flat(self, w: int, dtype=np.int64) -> list[np.ndarray]:
+        """Per class, flat cell offsets [rows_c, width_c] in a grid ``w`` cells wide (cached for the last width)."""
+        key = (w, dtype)
+        if key not in self._flat:
+            self._flat = {key: [(ty * w + tx).astype(dtype) for tx, ty in zip(self._dx, self._dy)]}
+        return self._flat[key]
 
 
 def _class_widths(lengths: np.ndarray, classes: int) -> list[int]:
@@ -175,22 +181,20 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Segments, w: int) -> np.ndarray:
     """bool[m]: every cell of segment ``seg[i]`` (offsets from the free flat cell ``base[i]``)
-    is free: per length class, one gather of the class's table columns (the padding tests
-    the base cell)."""
-    flats = table.flat(w)
-    if len(flats) == 1:
-        cells = flats[0][seg]
-        cells += base[:, None]
-        return _rows_all(np.take(free_flat, cells, mode="clip"))
+    is free: per length class, one gather of the class's table rows (the padding tests the
+    base cell). Cell indices are int32 where the grid allows (half the bytes to move)."""
+    dtype = np.int32 if free_flat.shape[0] < 2 ** 31 else np.int64
+    flats = table.flat(w, dtype)
+    base = base.astype(dtype)
     cls = table.cls[seg]
     order = np.argsort(cls, kind="stable")  # int8: a radix sort
     ends = np.cumsum(np.bincount(cls, minlength=len(flats)))
-    seg, base = seg[order], base[order]
+    local, base = table.local[seg[order]], base[order]
     out = np.empty(seg.shape[0], bool)
     start = 0
     for flat, end in zip(flats, ends.tolist()):
         if end > start:
-            cells = flat[seg[start:end]]
+            cells = flat[local[start:end]]
             cells += base[start:end, None]
             out[order[start:end]] = _rows_all(np.take(free_flat, cells, mode="clip"))
         start = end
