@@ -372,3 +372,33 @@ def test_sigterm_at_any_time_exits_130_saying_so(tiny_corpus, tmp_path, delay):
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 130 and "interrupted" in err, (delay, p.returncode, err[-2000:])
+
+
+def test_a_stop_inside_an_import_is_raised_once_the_import_returns(tmp_path, monkeypatch):
+    """The SIGTERM / Ctrl-C handler does not raise inside an import (a half-imported extension
+    module crashed the process); the stop is noted and SIGALRM raises it after the import."""
+    import importlib
+    import signal
+    import sys
+    import time
+
+    from dare_jax.core import stop
+
+    (tmp_path / "interrupted_mod.py").write_text(
+        "import sys\nfrom dare_jax.core import stop\nstop.interrupt(15, sys._getframe())\nDONE = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    old = signal.getsignal(signal.SIGALRM)
+    try:
+        mod = importlib.import_module("interrupted_mod")  # no KeyboardInterrupt inside the import
+        assert mod.DONE and stop.stop_requested()
+        with pytest.raises(KeyboardInterrupt):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 5:
+                time.sleep(0.01)
+        with pytest.raises(KeyboardInterrupt):  # outside an import it raises at once
+            stop.interrupt(15, sys._getframe())
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        stop._STOP.clear()
+        sys.modules.pop("interrupted_mod", None)

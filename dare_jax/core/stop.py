@@ -10,6 +10,7 @@ ran to its end.
 
 from __future__ import annotations
 
+import signal
 import threading
 
 _STOP = threading.Event()
@@ -30,7 +31,27 @@ def check_stop() -> None:
         raise KeyboardInterrupt
 
 
+_RETRY_S = 0.05  # how soon a stop that arrived inside an import is raised again
+
+
+def _importing(frame) -> bool:
+    """Whether ``frame`` or a caller of it runs the import machinery."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
 def interrupt(signum, frame) -> None:
-    """The signal handler of Ctrl-C and SIGTERM: note the stop, then raise KeyboardInterrupt."""
+    """The signal handler of Ctrl-C and SIGTERM: note the stop, then raise KeyboardInterrupt,
+    except inside an import: a KeyboardInterrupt raised halfway through the import of an
+    extension module (JAX's, at start-up) left it half made, and the process crashed
+    (SIGSEGV) instead of exiting 130. There the stop is noted and raised again by SIGALRM
+    every 50 ms until the import has returned."""
     request_stop()
+    if _importing(frame):
+        signal.signal(signal.SIGALRM, interrupt)
+        signal.setitimer(signal.ITIMER_REAL, _RETRY_S)
+        return
     raise KeyboardInterrupt
