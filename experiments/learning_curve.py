@@ -33,10 +33,9 @@ def param_count(model: dict) -> int:
 
     from dare_jax.core.config import EnvConfig
     from dare_jax.core.model_config import ModelConfig
-    from dare_jax.model.policy import fresh_params
+    from dare_jax.model.policy import count_params, fresh_params
 
-    shapes = jax.eval_shape(lambda: fresh_params(ModelConfig.from_dict(model), EnvConfig(), 0))
-    return int(sum(x.size for x in jax.tree_util.tree_leaves(shapes)))
+    return count_params(jax.eval_shape(lambda: fresh_params(ModelConfig.from_dict(model), EnvConfig(), 0)))
 
 
 def read_run(run: Path) -> dict:

@@ -383,9 +383,8 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
         cj, rxp = np.divmod(px - ox, k)
         ci, ryp = np.divmod(py - oy, k)
         sub = ryp * k + rxp
-        cnt = util_t["count"][sub]
-        pt = np.repeat(np.arange(sub.shape[0]), cnt)
-        pair = np.arange(pt.shape[0]) + np.repeat(util_t["first"][sub] - (np.cumsum(cnt) - cnt), cnt)
+        pt, within = _expand(util_t["count"][sub])
+        pair = util_t["first"][sub][pt] + within
         # the pair's node in the padded row_of (its point's lattice cell is -1 .. lw - 1, lh - 1)
         node = padded.reshape(-1)[((ci + pad) * wide + cj + pad)[pt] + (util_t["di"] * wide + util_t["dj"])[pair]]
         ok = node >= 0
