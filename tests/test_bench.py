@@ -50,6 +50,7 @@ def test_bench_rl_times_packed_lattice_and_collection():
 
 @pytest.mark.slow  # the full-size env step compiled, ~40 s
 def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
+    from dare_jax.core.errors import DareError
     from dare_jax.evaluation.onboard_bench import bench_onboard
 
     res = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2)
@@ -59,6 +60,15 @@ def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
         assert min(ms.values()) > 0 and ms["total"] >= ms["graph"] + ms["encoder"]
     assert res["speedup_vs_teacher"] == round(res["teacher"]["ms_per_call"]["total"] / res["ms_per_call"]["total"], 2)
     assert res["target_ms"] == 4.0 and res["within_target"] == (res["ms_per_call"]["total"] <= 4.0)
+    assert res["noise_layers"] == res["teacher"]["noise_layers"] == 4
+
+    # a student with 2 of the preset's 4 noise-model layers, against the full preset at 10 steps
+    thin = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2, noise_layers=2)
+    assert thin["size"] == "cpu" and thin["noise_layers"] == 2 and thin["ddim_steps"] == 1
+    assert thin["teacher"]["noise_layers"] == 4 and thin["teacher"]["ddim_steps"] == 10
+    assert thin["params"] < res["params"]
+    with pytest.raises(DareError, match="--noise-layers"):
+        bench_onboard(weights=str(tmp_path / "w.npz"), noise_layers=2)
 
 
 def test_bench_expert_workers_run_their_shares_side_by_side():

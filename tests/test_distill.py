@@ -128,3 +128,60 @@ def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path):
                        capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert "none.npz" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_layers(tiny_corpus, teacher, tmp_path):
+    """``--noise-layers``: the student's noise model keeps some of its teacher's layers (first
+    and last, evenly spaced between), trains, resumes exactly, and its card's command says so;
+    more layers than the teacher's, or another width, is refused."""
+    from dare_jax.core.model_config import student_layers
+    from dare_jax.model.planner import load_dare
+    from dare_jax.model.policy import thin_params
+    from dare_jax.onboard.planner import OnboardPlanner
+    from dare_jax.train.weights import load_run_params, load_weights
+
+    assert student_layers(4, 2) == [0, 3] and student_layers(8, 3) == [0, 4, 7] and student_layers(5, 5) == [0, 1, 2, 3, 4]
+    assert student_layers(4, 1) == [0]
+    with pytest.raises(DareError):
+        student_layers(2, 3)
+    tmc, tparams, _ = load_weights(teacher, TINY)
+    thin = thin_params(tparams, tmc, dataclasses.replace(tmc, noise_layers=1))
+    assert sorted(k for k in thin["noise"] if k.startswith("layer")) == ["layer0"]
+    for a, b in zip(_leaves(thin["noise"]["layer0"]), _leaves(tparams["noise"]["layer0"])):
+        np.testing.assert_array_equal(a, b)
+    for name in ("head", "input_emb", "cond_fc1", "ln_f"):
+        for a, b in zip(_leaves(thin["noise"][name]), _leaves(tparams["noise"][name])):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(DareError, match="noise_d"):
+        thin_params(tparams, tmc, dataclasses.replace(tmc, noise_d=2 * tmc.noise_d))
+
+    fast = {**FAST, "noise_layers": 1}
+    run = tmp_path / "thin"
+    train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=STEPS, overrides=fast, progress=False,
+          teacher=str(teacher))
+    part = tmp_path / "thin-part"
+    train("test", [tiny_corpus], [RunSpec(part, 0, 1e-3)], steps=STEPS, stop_at=3, overrides=fast, progress=False,
+          teacher=str(teacher))
+    train("test", [tiny_corpus], [RunSpec(part, 0, 1e-3)], steps=STEPS, resume=True, overrides=fast, progress=False,
+          teacher=str(teacher))
+    mc, student, _ = load_run_params(run, TINY, which="latest")
+    assert mc.noise_layers == 1 and "layer1" not in student["noise"]
+    for a, b in zip(_leaves(student), _leaves(load_run_params(part, TINY, which="latest")[1])):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_leaves(tparams["encoder"]), _leaves(student["encoder"])):
+        np.testing.assert_array_equal(a, b)
+    out = tmp_path / "thin.npz"
+    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(run), "--out", str(out)], check=True,
+                   capture_output=True)
+    from dare_jax.model.export import load_weights as load_file
+
+    assert load_file(out, TINY)[0].noise_layers == 1
+    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step")
+    assert OnboardPlanner.from_file(out, seed=0).policy.mc.noise_layers == 1
+    card = out.with_suffix(".md").read_text()
+    assert "--teacher-steps 5 --noise-layers 1 --data" in card and "its noise model's layers 0 of 2" in card
+
+    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(teacher), "--data", str(tiny_corpus),
+                        "--out", str(tmp_path / "more"), "--config", "test", "--noise-layers", "3"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr and "--noise-layers 3" in r.stderr

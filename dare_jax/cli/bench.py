@@ -112,7 +112,7 @@ def one_thread() -> None:
 def onboard(weights: str | None = None, config: str = "paper",
             map_spec: Annotated[str | None, tyro.conf.arg(name="map")] = None,
             ddim_steps: int | None = None, teacher: str | None = None, teacher_steps: int = 10,
-            votes: int | None = None, calls: int = 10, seed: int = 0,
+            votes: int | None = None, noise_layers: int | None = None, calls: int = 10, seed: int = 0,
             json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """The NumPy onboard planner: ms per plan() call (graph update, encoder, sampler), one thread.
 
@@ -130,6 +130,8 @@ def onboard(weights: str | None = None, config: str = "paper",
         teacher: the teacher's weights (unset: ``--weights`` at ``--teacher-steps``).
         teacher_steps: the DDIM steps of the teacher when it is ``--weights``'s model.
         votes: samples per plan for both (unset: each file's).
+        noise_layers: with fresh weights, time a student keeping this many of the preset's
+            noise-model layers (as ``distill --noise-layers``) against the full preset's teacher.
         calls: timed frames.
         seed: seed of the weights and the sampling.
         json_out: one line of JSON.
@@ -137,7 +139,7 @@ def onboard(weights: str | None = None, config: str = "paper",
     from dare_jax.evaluation.onboard_bench import bench_onboard as run
 
     res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed,
-              teacher=teacher, teacher_steps=teacher_steps, votes=votes)
+              teacher=teacher, teacher_steps=teacher_steps, votes=votes, noise_layers=noise_layers)
     res["threads"] = {v: os.environ.get(v) for v in THREAD_VARIABLES}
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 

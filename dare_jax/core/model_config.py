@@ -79,6 +79,16 @@ class ModelConfig(JsonConfig):
 
 
 
+def student_layers(have: int, want: int) -> list[int]:
+    """The teacher's noise-model layers a distilled student of ``want`` of its ``have`` layers
+    starts from, in order: evenly spaced, the first and (for two or more) the last kept."""
+    if not 1 <= want <= have:
+        raise DareError(f"a student has 1 to {have} noise-model layers (its teacher's), not {want}")
+    if want == 1:
+        return [0]
+    return [round(i * (have - 1) / (want - 1)) for i in range(want)]
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(JsonConfig):
     _kind = "train config"

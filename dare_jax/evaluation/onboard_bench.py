@@ -24,18 +24,26 @@ from pathlib import Path
 
 import numpy as np
 
+from dare_jax.core.errors import DareError
 from dare_jax.maps.sources import dare_maps_dir
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _fresh_weights(config: str, cfg, out: Path, seed: int) -> Path:
+def _fresh_weights(config: str, cfg, out: Path, seed: int, noise_layers: int | None = None) -> Path:
+    """Fresh weights of the ``config`` preset; with ``noise_layers``, of a student keeping that
+    many of its noise-model layers (``model.policy.thin_params``)."""
+    import dataclasses
+
     from dare_jax.core.model_config import preset
     from dare_jax.model.export import export_params
-    from dare_jax.model.policy import fresh_params
+    from dare_jax.model.policy import fresh_params, thin_params
 
     mc, _ = preset(config)
     params = fresh_params(mc, cfg, seed)
+    if noise_layers is not None:
+        want = dataclasses.replace(mc, noise_layers=noise_layers)
+        params, mc = thin_params(params, mc, want), want
     return export_params(params, mc, cfg, out, meta={"note": "freshly initialised (bench)"})
 
 
@@ -61,10 +69,14 @@ TARGET_MS = {"paper": 20.0, "cpu": 4.0}
 
 
 def _preset_of(mc) -> str | None:
+    """The preset whose size ``mc`` is: its architecture, or a distilled student of it (fewer
+    noise-model layers)."""
     from dare_jax.core.model_config import PRESETS
 
-    arch = lambda m: {k: v for k, v in m.to_dict().items() if k not in ("ddim_steps", "prediction", "dropout")}  # noqa: E731
-    return next((name for name, (pm, _) in PRESETS.items() if arch(pm) == arch(mc)), None)
+    skip = ("ddim_steps", "prediction", "dropout", "noise_layers")
+    arch = lambda m: {k: v for k, v in m.to_dict().items() if k not in skip}  # noqa: E731
+    return next((name for name, (pm, _) in PRESETS.items()
+                 if arch(pm) == arch(mc) and mc.noise_layers <= pm.noise_layers), None)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -77,13 +89,15 @@ def _summary(rows: list[dict]) -> dict:
 
 def bench_onboard(weights: str | None = None, config: str = "paper", map: str | None = None,
                   ddim_steps: int | None = None, warm_steps: int = 40, calls: int = 10, seed: int = 0,
-                  teacher: str | None = None, teacher_steps: int = 10, votes: int | None = None) -> dict:
+                  teacher: str | None = None, teacher_steps: int = 10, votes: int | None = None,
+                  noise_layers: int | None = None) -> dict:
     """ms per ``plan()`` call split into graph update, encoder and sampler (medians over
     ``calls`` consecutive frames) of the planner of ``weights`` (fresh weights of ``config``
     size when None; ``ddim_steps`` None: the file's steps, 1 for fresh weights) and of its
     teacher on the same frames: ``teacher``'s file at its own steps, or (None) the same
-    weights at ``teacher_steps``, which times a teacher of the same size. ``votes`` None:
-    the file's."""
+    weights at ``teacher_steps``, which times a teacher of the same size. ``noise_layers``
+    (fresh weights only): the planner is a student with that many of the preset's noise-model
+    layers, its teacher the full preset at ``teacher_steps``. ``votes`` None: the file's."""
     import functools
 
     import jax
@@ -101,13 +115,18 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
         map = str(default) if default.is_file() else "generated:1:0"
     names, free, start = resolve_maps(map, cfg, limit=1)
     with tempfile.TemporaryDirectory() as tmp:
-        path = Path(weights) if weights else _fresh_weights(config, cfg, Path(tmp) / "w.npz", seed)
+        if noise_layers is not None and (weights or teacher):
+            raise DareError("--noise-layers thins fresh weights: leave out --weights and --teacher")
+        path = Path(weights) if weights else _fresh_weights(config, cfg, Path(tmp) / "w.npz", seed, noise_layers)
+        if noise_layers is not None:
+            teacher = str(_fresh_weights(config, cfg, Path(tmp) / "teacher.npz", seed))
         t = time.perf_counter()
         planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps or (None if weights else 1), seed=seed,
                                            votes=votes)
         load_s = time.perf_counter() - t
         n_params = int(sum(a.size for a in read_weights(path)[0].values()))
-        slow = OnboardPlanner.from_file(teacher, seed=seed, votes=votes) if teacher else \
+        slow = OnboardPlanner.from_file(teacher, ddim_steps=teacher_steps if noise_layers is not None else None,
+                                        seed=seed, votes=votes) if teacher else \
             OnboardPlanner.from_file(path, ddim_steps=teacher_steps, seed=seed, votes=votes)
     reset = jax.jit(functools.partial(E.reset, cfg=cfg))
     step = jax.jit(functools.partial(E.step, cfg=cfg))
@@ -149,12 +168,13 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     return {
         "bench": "onboard", "config": config if not weights else "from weights", "size": size,
         "weights": str(weights or "fresh"), "params": n_params,
-        "ddim_steps": planner.policy.ddim_steps, "votes": planner.votes, "map": names[0], "grid": list(free[0].shape),
+        "ddim_steps": planner.policy.ddim_steps, "noise_layers": planner.mc.noise_layers, "votes": planner.votes, "map": names[0], "grid": list(free[0].shape),
         "hops_before_timing": hops - len(rows), "calls": len(rows),
         "nodes": int(statistics.median(r["nodes"] for r in rows)),
         "frontiers": int(statistics.median(r["frontiers"] for r in rows)),
         **mine,
-        "teacher": {"weights": str(teacher or weights or "fresh"), "ddim_steps": slow.policy.ddim_steps,
+        "teacher": {"weights": str("fresh" if noise_layers is not None else teacher or weights or "fresh"),
+                    "ddim_steps": slow.policy.ddim_steps, "noise_layers": slow.mc.noise_layers,
                     "votes": slow.votes, **theirs},
         "speedup_vs_teacher": round(theirs["ms_per_call"]["total"] / total, 2) if total > 0 else None,
         "target_ms": target, "within_target": None if target is None else bool(total <= target),

@@ -16,7 +16,7 @@ import numpy as np
 
 from dare_jax.core.actions import decode_actions
 from dare_jax.core.errors import DareError
-from dare_jax.core.model_config import ModelConfig
+from dare_jax.core.model_config import ModelConfig, student_layers
 from dare_jax.core.schedule import cosine_schedule
 from dare_jax.model.encoder import GraphEncoder
 from dare_jax.model.graph_batch import FlatGraph
@@ -123,6 +123,20 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
             leaf = jnp.zeros_like(ref) if sub in _RESIDUAL_OUT[keys[0]] else ref
         out.append(leaf)
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(fresh), out)
+
+
+def thin_params(params: dict, have: ModelConfig, want: ModelConfig) -> dict:
+    """``params`` of config ``have`` as a model of config ``want``, which may only have fewer
+    noise-model layers: the student's layer i is the teacher's layer ``student_layers(...)[i]``,
+    everything else (encoder, embeddings, condition MLP, head) is the teacher's."""
+    diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
+    if diff - {"noise_layers"}:
+        raise DareError("a thinned model differs from its teacher only in noise_layers, not in "
+                        + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff - {"noise_layers"})))
+    keep = student_layers(have.noise_layers, want.noise_layers)
+    noise = {k: v for k, v in params["noise"].items() if not k.startswith("layer")}
+    noise.update({f"layer{i}": params["noise"][f"layer{j}"] for i, j in enumerate(keep)})
+    return {**params, "noise": noise}
 
 
 def count_params(params) -> int:

@@ -396,7 +396,7 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     vis = np.zeros(n, bool)
     vis[robot] = visit_robot
     if visited:
-        vis_ij = np.array(sorted(visited), np.int64).reshape(-1, 2) - [i0, j0]
+        vis_ij = np.array(list(visited), np.int64).reshape(-1, 2) - [i0, j0]
         inside = (vis_ij[:, 0] >= 0) & (vis_ij[:, 0] < lh) & (vis_ij[:, 1] >= 0) & (vis_ij[:, 1] < lw)
         vrow = row_of[vis_ij[inside, 0], vis_ij[inside, 1]]
         vis[vrow[vrow >= 0]] = True

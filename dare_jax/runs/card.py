@@ -8,6 +8,7 @@ import platform
 from pathlib import Path
 
 from dare_jax.core.errors import DareError
+from dare_jax.core.model_config import student_layers
 from dare_jax.data.info import corpus_info
 from dare_jax.data.manifest import DEMOS_LEGACY_BATCH
 
@@ -68,6 +69,9 @@ def _train_command(cfg: dict, run) -> str:
     if cfg.get("teacher"):
         head = (f"dare-jax distill {cfg['teacher']['path']} --ddim-steps {cfg['model']['ddim_steps']} "
                 f"--teacher-steps {cfg['train']['teacher_steps']}")
+        layers = cfg["model"]["noise_layers"]
+        if layers != cfg["teacher"]["model"]["noise_layers"]:
+            head += f" --noise-layers {layers}"
     else:
         head = "dare-jax train"
     return (f"{head} --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
@@ -186,7 +190,10 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"{' (this run; plus those of the model it started from)' if cfg.get('init') or cfg.get('teacher') else ''} |",
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
         *([f"| distilled from | `{cfg['teacher']['path']}` (`dare-jax distill`: its {tc['teacher_steps']}-step DDIM "
-           f"samples from the same noise; its encoder, frozen) |"] if cfg.get("teacher") else []),
+           f"samples from the same noise; its encoder, frozen"
+           + (f"; its noise model's layers {', '.join(map(str, student_layers(cfg['teacher']['model']['noise_layers'], mc['noise_layers'])))} "
+              f"of {cfg['teacher']['model']['noise_layers']} to start from"
+              if mc["noise_layers"] != cfg["teacher"]["model"]["noise_layers"] else "") + ") |"] if cfg.get("teacher") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"

@@ -37,7 +37,7 @@ from dare_jax.core.model_config import ModelConfig, TrainConfig, preset
 from dare_jax.data.manifest import as_paths, load_many
 from dare_jax.data.reader import CorpusReader, is_val_episode
 from dare_jax.model.graph_batch import FlatGraph
-from dare_jax.model.policy import count_params, init_params
+from dare_jax.model.policy import count_params, init_params, thin_params
 from dare_jax.runs import checkpoints as ckpt
 from dare_jax.runs.runlog import RunLog
 from dare_jax.runs.runtime import is_primary, place_state, process_local
@@ -399,9 +399,12 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
             raise DareError(f"teacher_steps must lie in 1..{tea.mc.diffusion_steps} (the teacher's diffusion "
                             f"steps), got {tc.teacher_steps}")
         for f in dataclasses.fields(ModelConfig):
-            if f.name not in ("ddim_steps", "prediction") and getattr(mc, f.name) != getattr(tea.mc, f.name):
-                raise DareError(f"a student keeps its teacher's model except ddim_steps and prediction: "
-                                f"{f.name} {getattr(tea.mc, f.name)} -> {getattr(mc, f.name)}")
+            if f.name not in ("ddim_steps", "prediction", "noise_layers") and getattr(mc, f.name) != getattr(tea.mc, f.name):
+                raise DareError(f"a student keeps its teacher's model except ddim_steps, prediction and fewer "
+                                f"noise_layers: {f.name} {getattr(tea.mc, f.name)} -> {getattr(mc, f.name)}")
+        if not 1 <= mc.noise_layers <= tea.mc.noise_layers:
+            raise DareError(f"--noise-layers {mc.noise_layers}: a student has 1 to {tea.mc.noise_layers} noise-model "
+                            f"layers (its teacher's)")
     else:
         mc, tc = configs(config, overrides, steps)
         if tc.teacher_steps:
@@ -441,8 +444,10 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     states = new_states(mc, tc, cfg, [r.seed for r in runs], [r.lr for r in runs])
     if init:
         states = init_from(states, init, mc, cfg)
-    if plan.teacher is not None:  # the student starts as its teacher
-        states = with_params(states, plan.teacher.params, f"teacher {plan.teacher.path}")
+    if plan.teacher is not None:  # the student starts as its teacher (or some of its noise-model layers)
+        start_params = plan.teacher.params if mc.noise_layers == plan.teacher.mc.noise_layers else \
+            thin_params(plan.teacher.params, plan.teacher.mc, dataclasses.replace(plan.teacher.mc, noise_layers=mc.noise_layers))
+        states = with_params(states, start_params, f"teacher {plan.teacher.path}")
         plan.teacher.params = place_state(plan.teacher.params)
     states = place_state(states)  # the same state on every device of every process
     start, capacity = 0, 0
