@@ -179,7 +179,8 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
     assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step")
     assert OnboardPlanner.from_file(out, seed=0).policy.mc.noise_layers == 1
     card = out.with_suffix(".md").read_text()
-    assert "--teacher-steps 5 --noise-layers 1 --data" in card and "its noise model's layers 0 of 2" in card
+    assert "--teacher-steps 5 --noise-layers 1 --data" in card and "its 1 noise-model layer started as the teacher's layer 0 of 2" in card
+    assert "noise model x 1 layer," in card
 
     r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(teacher), "--data", str(tiny_corpus),
                         "--out", str(tmp_path / "more"), "--config", "test", "--noise-layers", "3"],

@@ -253,18 +253,16 @@ class OnboardPlanner:
                 np.asarray(noise, np.float32).reshape(shape)
             noise = (np.float32(temp) * eps).astype(np.float32)
             noise = noise if self.votes > 1 else noise[0]
-        picks = []
         xs = self.policy.sample(cond, noise=noise, rng=self.rng, votes=self.votes)  # [votes, Tp, A]
-        for x in xs:
-            hops = decode_actions(x, self.radius)[self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
-            decoded = int(hops[0])
-            ok = bool(g.edge[g.robot, decoded])
-            k = decoded if ok else fallback_choice(hops, g.edge[g.robot], g.offsets, settings.self_slot)
-            hops[0] = k
-            picks.append((k, x, hops, decoded, ok))
-        ks = [p[0] for p in picks]
+        all_hops = decode_actions(xs, self.radius)[:, self.policy.mc.obs_horizon - 1:]  # steps t, t+1, ... (token 0 is t-1)
+        decoded_all = all_hops[:, 0].tolist()
+        ok_all = g.edge[g.robot, all_hops[:, 0]].tolist()
+        ks = [d if ok else fallback_choice(h, g.edge[g.robot], g.offsets, settings.self_slot)
+              for d, ok, h in zip(decoded_all, ok_all, all_hops)]
         counts = [ks.count(k) for k in ks]
-        k, x, hops, decoded, ok = picks[counts.index(max(counts))]
+        best = counts.index(max(counts))  # the most chosen hop, ties to the earliest sample
+        k, x, hops, decoded, ok = ks[best], xs[best], all_hops[best], decoded_all[best], ok_all[best]
+        hops[0] = k
         self.prev_feature = feat
         self.steps += 1
         steps = np.cumsum(g.offsets[hops] * settings.node_cells, axis=0)  # (dx, dy) cells

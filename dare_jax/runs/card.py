@@ -64,6 +64,16 @@ def _changed(cfg: dict) -> str:
     return flags
 
 
+def _thinned_note(layers: int, teacher_layers: int) -> str:
+    """How a student with fewer noise-model layers than its teacher started (empty if it has as many)."""
+    if layers == teacher_layers:
+        return ""
+    kept = student_layers(teacher_layers, layers)
+    plural = "s" if layers != 1 else ""
+    return (f"; its {layers} noise-model layer{plural} started as the teacher's layer{plural} "
+            f"{', '.join(map(str, kept))} of {teacher_layers}")
+
+
 def _train_command(cfg: dict, run) -> str:
     """The ``train`` (or ``distill``) line that remakes the run."""
     if cfg.get("teacher"):
@@ -178,7 +188,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"{'; ' + meta['which_note'] if meta.get('which_note') else ''}).", "",
         "| | |", "|---|---|",
         f"| config | `{cfg['preset']}` preset: d {mc['d_model']} encoder x {mc['enc_layers']} layers, "
-        f"d {mc['noise_d']} noise model x {mc['noise_layers']} layers, K = {mc['diffusion_steps']} |",
+        f"d {mc['noise_d']} noise model x {mc['noise_layers']} layer{'s' if mc['noise_layers'] != 1 else ''}, "
+        f"K = {mc['diffusion_steps']} |",
         f"| corpus | {', '.join(cfg['data'])}: {info.get('episodes')} episodes, {info.get('steps')} steps "
         f"({provenance(info.get('meta', []))}) |",
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
@@ -191,9 +202,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
         *([f"| distilled from | `{cfg['teacher']['path']}` (`dare-jax distill`: its {tc['teacher_steps']}-step DDIM "
            f"samples from the same noise; its encoder, frozen"
-           + (f"; its noise model's layers {', '.join(map(str, student_layers(cfg['teacher']['model']['noise_layers'], mc['noise_layers'])))} "
-              f"of {cfg['teacher']['model']['noise_layers']} to start from"
-              if mc["noise_layers"] != cfg["teacher"]["model"]["noise_layers"] else "") + ") |"] if cfg.get("teacher") else []),
+           + _thinned_note(mc["noise_layers"], cfg["teacher"]["model"]["noise_layers"]) + ") |"] if cfg.get("teacher") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"
