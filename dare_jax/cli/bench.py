@@ -116,9 +116,10 @@ def onboard(weights: str | None = None, config: str = "paper",
             json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """The NumPy onboard planner: ms per plan() call (graph update, encoder, sampler), one thread.
 
-    Times the planner of ``--weights`` (fresh ``--config`` weights when unset, sampling in
-    one DDIM step as a distilled student does) and its 10-step teacher on the same frames:
-    ``--teacher FILE``, or the same weights at ``--teacher-steps``. The JSON holds both, the
+    Times the planner of ``--weights`` and its 10-step teacher on the same frames:
+    ``--teacher FILE``, or the same weights at ``--teacher-steps``. Unset, fresh ``--config``
+    weights: a student as the shipped one is made (one DDIM step, a quarter of the preset's
+    noise-model layers; ``--noise-layers``) against the full preset at ``--teacher-steps``. The JSON holds both, the
     speed-up and the preset's target (paper 20 ms, cpu 4 ms). Sets OMP/OpenBLAS/MKL threads
     to 1 before NumPy loads its BLAS (run it in a fresh process).
 
@@ -130,8 +131,9 @@ def onboard(weights: str | None = None, config: str = "paper",
         teacher: the teacher's weights (unset: ``--weights`` at ``--teacher-steps``).
         teacher_steps: the DDIM steps of the teacher when it is ``--weights``'s model.
         votes: samples per plan for both (unset: each file's).
-        noise_layers: with fresh weights, time a student keeping this many of the preset's
-            noise-model layers (as ``distill --noise-layers``) against the full preset's teacher.
+        noise_layers: with fresh weights, the student's noise-model layers of the preset's (as
+            ``distill --noise-layers``; unset: a quarter, as the shipped student; the preset's
+            own count: a full-size student), timed against the full preset's teacher.
         calls: timed frames.
         seed: seed of the weights and the sampling.
         json_out: one line of JSON.

@@ -63,6 +63,18 @@ def guidepost_hop(graph) -> int | None:
     return node
 
 
+# fresh weights time the student the shipped recipe makes at that size: one DDIM step and a
+# quarter of the preset's noise-model layers (the shipped `cpu` student keeps 1 of 4)
+FRESH_STUDENT_SHARE = 4
+
+
+def fresh_student_layers(config: str) -> int:
+    """Noise-model layers of the fresh student ``bench_onboard`` times by default."""
+    from dare_jax.core.model_config import preset
+
+    return max(1, preset(config)[0].noise_layers // FRESH_STUDENT_SHARE)
+
+
 # ms a call the onboard planner should stay under, one thread, per preset (the paper's
 # planner takes 1.29 s a step on the robot's CPU)
 TARGET_MS = {"paper": 20.0, "cpu": 4.0}
@@ -95,9 +107,10 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     ``calls`` consecutive frames) of the planner of ``weights`` (fresh weights of ``config``
     size when None; ``ddim_steps`` None: the file's steps, 1 for fresh weights) and of its
     teacher on the same frames: ``teacher``'s file at its own steps, or (None) the same
-    weights at ``teacher_steps``, which times a teacher of the same size. ``noise_layers``
-    (fresh weights only): the planner is a student with that many of the preset's noise-model
-    layers, its teacher the full preset at ``teacher_steps``. ``votes`` None: the file's."""
+    weights at ``teacher_steps``, which times a teacher of the same size. Fresh weights time
+    a student with ``noise_layers`` of the preset's noise-model layers (None: a quarter,
+    ``fresh_student_layers``, as the shipped student) against the full preset at
+    ``teacher_steps``. ``votes`` None: the file's."""
     import functools
 
     import jax
@@ -117,6 +130,8 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     with tempfile.TemporaryDirectory() as tmp:
         if noise_layers is not None and (weights or teacher):
             raise DareError("--noise-layers thins fresh weights: leave out --weights and --teacher")
+        if weights is None and teacher is None and noise_layers is None:
+            noise_layers = fresh_student_layers(config)
         path = Path(weights) if weights else _fresh_weights(config, cfg, Path(tmp) / "w.npz", seed, noise_layers)
         if noise_layers is not None:
             teacher = str(_fresh_weights(config, cfg, Path(tmp) / "teacher.npz", seed))
