@@ -388,6 +388,22 @@ def sim_grid(free, start, cfg, steps=0):
     return to_grid(np.asarray(state.belief)), np.asarray(state.graph.cells)[int(state.node)]
 
 
+def test_occupancy_to_belief_reads_every_value_by_the_thresholds():
+    """Every int8 value (the fast byte path) and wider integers (the comparison path) map to
+    -1 unknown / 0 free (0..free) / 1 occupied (>= occupied), for several thresholds."""
+    from dare_jax.onboard.planner import occupancy_to_belief
+
+    values = np.arange(-128, 128)
+    for free, occ in ((25, 65), (0, 1), (0, 100), (50, 51), (99, 100)):
+        want = np.where((values >= 0) & (values <= free), 0, np.where(values >= occ, 1, -1))
+        for grid in (values.astype(np.int8).reshape(16, 16), values.astype(np.int8).reshape(16, 16)[:, ::3],
+                     (values * 2).astype(np.int16).reshape(16, 16) // 2):
+            got = occupancy_to_belief(grid, free, occ)
+            assert got.dtype == np.int8 and got.shape == grid.shape
+            np.testing.assert_array_equal(got, want.reshape(16, 16)[:, : grid.shape[1]] if grid.shape[1] == 16
+                                          else want.reshape(16, 16)[:, ::3])
+
+
 def test_planner_world_frame_anchor_and_state(weights):
     path = weights[0]
     free, start = tiny_maps(2, 0)

@@ -57,10 +57,20 @@ class OnboardWeightsError(OnboardError, WeightsError):
 
 
 def occupancy_to_belief(grid: np.ndarray, free_threshold: int = 25, occupied_threshold: int = 65) -> np.ndarray:
-    """OccupancyGrid values -> belief int8 (-1 unknown, 0 free, 1 occupied)."""
-    belief = np.full(grid.shape, UNKNOWN, np.int8)
-    belief[(grid >= 0) & (grid <= free_threshold)] = FREE
-    belief[grid >= occupied_threshold] = OCCUPIED
+    """OccupancyGrid values -> belief int8 (-1 unknown, 0 free, 1 occupied): free at
+    0..``free_threshold``, occupied from ``occupied_threshold``, unknown otherwise.
+    An int8 grid (the message's type) is read as bytes, where -1 is 255: two comparisons."""
+    grid = np.asarray(grid)
+    if grid.dtype != np.int8 or not 0 <= free_threshold < occupied_threshold <= 127:
+        belief = np.full(grid.shape, UNKNOWN, np.int8)
+        belief[(grid >= 0) & (grid <= free_threshold)] = FREE
+        belief[grid >= occupied_threshold] = OCCUPIED
+        return belief
+    belief = np.less_equal(grid.view(np.uint8), free_threshold).view(np.int8)  # 1: free
+    occupied = np.greater_equal(grid, occupied_threshold).view(np.int8)
+    belief += occupied  # free 1, occupied 2, unknown 0
+    belief += occupied
+    belief -= 1
     return belief
 
 
@@ -128,6 +138,7 @@ class OnboardPlanner:
         self.seed = seed
         self.robot_search_cells = int(robot_search_cells)
         self.max_frontiers = max_frontiers
+        self._settings: dict[tuple, GraphSettings] = {}  # settings_for, per resolution and settings
         self.last: dict = {}
         self.reset()
         try:  # build the line-of-sight tables of the trained cell size now, not in the first plan()
@@ -162,6 +173,13 @@ class OnboardPlanner:
     # ---- one planning cycle ----------------------------------------------------------------
 
     def settings_for(self, resolution: float) -> GraphSettings:
+        key = (resolution, self.node_resolution, self.utility_range, self.frontier_voxel, self.min_utility,
+               self.radius, self.max_frontiers)
+        if key not in self._settings:
+            self._settings[key] = self._settings_for(resolution)
+        return self._settings[key]
+
+    def _settings_for(self, resolution: float) -> GraphSettings:
         return GraphSettings(
             node_cells=int(_metres_in_cells(self.node_resolution, resolution, "node_resolution", True)),
             cell_size=float(resolution),
