@@ -30,9 +30,9 @@ from dare_jax.maps.sources import dare_maps_dir
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _fresh_weights(config: str, cfg, out: Path, seed: int, noise_layers: int | None = None) -> Path:
-    """Fresh weights of the ``config`` preset; with ``noise_layers``, of a student keeping that
-    many of its noise-model layers (``model.policy.thin_params``)."""
+def _fresh_weights(config: str, cfg, folder: Path, seed: int, noise_layers: int) -> tuple[Path, Path]:
+    """Fresh weights of the ``config`` preset written to ``folder``: (a student keeping
+    ``noise_layers`` of its noise-model layers, ``model.policy.thin_params``; the full preset)."""
     import dataclasses
 
     from dare_jax.core.model_config import preset
@@ -41,10 +41,10 @@ def _fresh_weights(config: str, cfg, out: Path, seed: int, noise_layers: int | N
 
     mc, _ = preset(config)
     params = fresh_params(mc, cfg, seed)
-    if noise_layers is not None:
-        want = dataclasses.replace(mc, noise_layers=noise_layers)
-        params, mc = thin_params(params, mc, want), want
-    return export_params(params, mc, cfg, out, meta={"note": "freshly initialised (bench)"})
+    meta = {"note": "freshly initialised (bench)"}
+    smc = dataclasses.replace(mc, noise_layers=noise_layers)
+    return (export_params(thin_params(params, mc, smc), smc, cfg, folder / "student.npz", meta=meta),
+            export_params(params, mc, cfg, folder / "teacher.npz", meta=meta))
 
 
 def to_grid(belief: np.ndarray) -> np.ndarray:
@@ -68,11 +68,16 @@ def guidepost_hop(graph) -> int | None:
 FRESH_STUDENT_SHARE = 4
 
 
-def fresh_student_layers(config: str) -> int:
-    """Noise-model layers of the fresh student ``bench_onboard`` times by default."""
+def preset_layers(config: str) -> int:
+    """The ``config`` preset's noise-model layers."""
     from dare_jax.core.model_config import preset
 
-    return max(1, preset(config)[0].noise_layers // FRESH_STUDENT_SHARE)
+    return preset(config)[0].noise_layers
+
+
+def fresh_student_layers(config: str) -> int:
+    """Noise-model layers of the fresh student ``bench_onboard`` times by default."""
+    return max(1, preset_layers(config) // FRESH_STUDENT_SHARE)
 
 
 # ms a call the onboard planner should stay under, one thread, per preset (the paper's
@@ -130,19 +135,19 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     with tempfile.TemporaryDirectory() as tmp:
         if noise_layers is not None and (weights or teacher):
             raise DareError("--noise-layers thins fresh weights: leave out --weights and --teacher")
-        if weights is None and teacher is None and noise_layers is None:
-            noise_layers = fresh_student_layers(config)
-        path = Path(weights) if weights else _fresh_weights(config, cfg, Path(tmp) / "w.npz", seed, noise_layers)
-        if noise_layers is not None:
-            teacher = str(_fresh_weights(config, cfg, Path(tmp) / "teacher.npz", seed))
+        path, slow_path = Path(weights) if weights else None, None  # slow_path: a fresh full-size teacher
+        if weights is None and teacher is None:
+            path, slow_path = _fresh_weights(config, cfg, Path(tmp), seed,
+                                             noise_layers if noise_layers is not None else fresh_student_layers(config))
+        elif weights is None:
+            path = _fresh_weights(config, cfg, Path(tmp), seed, preset_layers(config))[0]  # all its layers
         t = time.perf_counter()
         planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps or (None if weights else 1), seed=seed,
                                            votes=votes)
         load_s = time.perf_counter() - t
         n_params = int(sum(a.size for a in read_weights(path)[0].values()))
-        slow = OnboardPlanner.from_file(teacher, ddim_steps=teacher_steps if noise_layers is not None else None,
-                                        seed=seed, votes=votes) if teacher else \
-            OnboardPlanner.from_file(path, ddim_steps=teacher_steps, seed=seed, votes=votes)
+        slow = OnboardPlanner.from_file(teacher, seed=seed, votes=votes) if teacher else \
+            OnboardPlanner.from_file(slow_path or path, ddim_steps=teacher_steps, seed=seed, votes=votes)
     reset = jax.jit(functools.partial(E.reset, cfg=cfg))
     step = jax.jit(functools.partial(E.step, cfg=cfg))
     state = reset(jax.random.key(seed), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
@@ -188,9 +193,8 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
         "nodes": int(statistics.median(r["nodes"] for r in rows)),
         "frontiers": int(statistics.median(r["frontiers"] for r in rows)),
         **mine,
-        "teacher": {"weights": str("fresh" if noise_layers is not None else teacher or weights or "fresh"),
-                    "ddim_steps": slow.policy.ddim_steps, "noise_layers": slow.mc.noise_layers,
-                    "votes": slow.votes, **theirs},
+        "teacher": {"weights": str(teacher or weights or "fresh"), "ddim_steps": slow.policy.ddim_steps,
+                    "noise_layers": slow.mc.noise_layers, "votes": slow.votes, **theirs},
         "speedup_vs_teacher": round(theirs["ms_per_call"]["total"] / total, 2) if total > 0 else None,
         "target_ms": target, "within_target": None if target is None else bool(total <= target),
         "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None,

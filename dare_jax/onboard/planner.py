@@ -24,6 +24,7 @@ horizon 2; the first call repeats its own), the visited nodes and the sampling R
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -72,6 +73,18 @@ def occupancy_to_belief(grid: np.ndarray, free_threshold: int = 25, occupied_thr
     belief += occupied
     belief -= 1
     return belief
+
+
+@functools.lru_cache(maxsize=64)
+def _graph_settings(resolution: float, node_resolution: float, utility_range: float, frontier_voxel: float,
+                    min_utility: int, radius: int, max_frontiers) -> GraphSettings:
+    """A planner's graph settings at a grid resolution (built once per combination)."""
+    return GraphSettings(
+        node_cells=int(_metres_in_cells(node_resolution, resolution, "node_resolution", True)),
+        cell_size=resolution,
+        utility_cells=_metres_in_cells(utility_range, resolution, "utility_range", False),
+        voxel_cells=max(1, int(round(frontier_voxel / resolution))),
+        min_utility=min_utility, neighbour_radius=radius, max_frontiers=max_frontiers)
 
 
 def _finite_pair(value, what: str) -> np.ndarray:
@@ -138,7 +151,6 @@ class OnboardPlanner:
         self.seed = seed
         self.robot_search_cells = int(robot_search_cells)
         self.max_frontiers = max_frontiers
-        self._settings: dict[tuple, GraphSettings] = {}  # settings_for, per resolution and settings
         self.last: dict = {}
         self.reset()
         try:  # build the line-of-sight tables of the trained cell size now, not in the first plan()
@@ -173,19 +185,8 @@ class OnboardPlanner:
     # ---- one planning cycle ----------------------------------------------------------------
 
     def settings_for(self, resolution: float) -> GraphSettings:
-        key = (resolution, self.node_resolution, self.utility_range, self.frontier_voxel, self.min_utility,
-               self.radius, self.max_frontiers)
-        if key not in self._settings:
-            self._settings[key] = self._settings_for(resolution)
-        return self._settings[key]
-
-    def _settings_for(self, resolution: float) -> GraphSettings:
-        return GraphSettings(
-            node_cells=int(_metres_in_cells(self.node_resolution, resolution, "node_resolution", True)),
-            cell_size=float(resolution),
-            utility_cells=_metres_in_cells(self.utility_range, resolution, "utility_range", False),
-            voxel_cells=max(1, int(round(self.frontier_voxel / resolution))),
-            min_utility=self.min_utility, neighbour_radius=self.radius, max_frontiers=self.max_frontiers)
+        return _graph_settings(float(resolution), self.node_resolution, self.utility_range, self.frontier_voxel,
+                               self.min_utility, self.radius, self.max_frontiers)
 
     def belief(self, grid) -> np.ndarray:
         """Check an OccupancyGrid array and convert it to a belief (-1/0/1)."""

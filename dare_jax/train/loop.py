@@ -445,9 +445,9 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
     if init:
         states = init_from(states, init, mc, cfg)
     if plan.teacher is not None:  # the student starts as its teacher (or some of its noise-model layers)
-        start_params = plan.teacher.params if mc.noise_layers == plan.teacher.mc.noise_layers else \
-            thin_params(plan.teacher.params, plan.teacher.mc, dataclasses.replace(plan.teacher.mc, noise_layers=mc.noise_layers))
-        states = with_params(states, start_params, f"teacher {plan.teacher.path}")
+        tmc = plan.teacher.mc
+        start = thin_params(plan.teacher.params, tmc, dataclasses.replace(tmc, noise_layers=mc.noise_layers))
+        states = with_params(states, start, f"teacher {plan.teacher.path}")
         plan.teacher.params = place_state(plan.teacher.params)
     states = place_state(states)  # the same state on every device of every process
     start, capacity = 0, 0
