@@ -565,3 +565,52 @@ def test_two_processes_train_and_resume_one_run_equal_to_one_process(tiny_corpus
     keys = [(r["kind"], r["step"]) for r in recs]
     assert len(keys) == len(set(keys)) and ("val", STEPS) in keys  # written once, by process 0
     assert (out / "loss.png").is_file() and json.loads((out / "config.json").read_text())["seed"] == 0
+
+
+def test_diffusion_batch_trains_several_noise_draws_on_one_encoding(tiny_corpus, init_ema):
+    """``diffusion_batch`` M: a sample's loss is the mean over M (step, noise) draws of its one
+    encoded condition; M = 1 is the single-draw loss, bit for bit."""
+    import jax.numpy as jnp
+
+    from dare_jax.core.model_config import TrainConfig, preset
+    from dare_jax.core.schedule import cosine_schedule
+    from dare_jax.data.reader import CorpusReader
+    from dare_jax.model.graph_batch import FlatGraph
+    from dare_jax.model.policy import DarePolicy
+    from dare_jax.train.data import pack_batch
+    from dare_jax.train.step import per_sample_loss
+
+    mc, _ = preset("test")
+    packs, actions = pack_batch(next(CorpusReader(tiny_corpus, TINY, "all").batches(3, seed=2)), TINY, 1, 64)
+    g = FlatGraph(**{k: jnp.asarray(v[0]) for k, v in packs.items()})
+    a = jnp.asarray(actions[0])
+    keys = jax.random.split(jax.random.key(7), a.shape[0])
+    model = DarePolicy(mc)
+    ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
+    cond = model.apply({"params": init_ema}, g, method=DarePolicy.encode).reshape(a.shape[0], mc.obs_horizon, -1)
+
+    def reference(draws):  # each draw through the noise model on its own
+        out = []
+        for i in range(a.shape[0]):
+            k_t, k_n, _ = jax.random.split(keys[i], 3)
+            ks = jax.random.randint(k_t, () if draws == 1 else (draws,), 0, mc.diffusion_steps).reshape(-1)
+            eps = jax.random.normal(k_n, (() if draws == 1 else (draws,)) + a.shape[1:]).reshape((-1,) + a.shape[1:])
+            losses = []
+            for k, e in zip(ks, eps):
+                x = jnp.sqrt(ac[k]) * a[i] + jnp.sqrt(1 - ac[k]) * e
+                pred = model.apply({"params": init_ema}, x[None], k[None], cond[i][None],
+                                   method=DarePolicy.predict_noise)[0]
+                losses.append(jnp.mean((pred - (a[i] if mc.prediction == "sample" else e)) ** 2))
+            out.append(np.mean(np.asarray(losses, np.float64)))
+        return np.asarray(out)
+
+    one = np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False))
+    np.testing.assert_array_equal(one, np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False, draws=1)))
+    np.testing.assert_allclose(one, reference(1), rtol=1e-5)
+    four = np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False, draws=4))
+    np.testing.assert_allclose(four, reference(4), rtol=1e-5)
+    assert not np.allclose(four, one)  # more draws, another loss estimate
+    with pytest.raises(DareError, match="diffusion_batch"):
+        TrainConfig(diffusion_batch=0)
+    with pytest.raises(DareError, match="diffusion_batch applies to behaviour cloning"):
+        TrainConfig(diffusion_batch=2, teacher_steps=10)

@@ -147,11 +147,15 @@ def onboard(weights: str | None = None, config: str = "paper",
 
 
 def train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None, seed: int = 0,
-          json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Samples/s of the full train step (forward, backward, AdamW, EMA) on this machine."""
+          diffusion_batch: int = 1, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """Samples/s of the full train step (forward, backward, AdamW, EMA) on this machine.
+
+    Args:
+        diffusion_batch: noise draws per encoded sample (``TrainConfig.diffusion_batch``).
+    """
     from dare_jax.train.bench import bench_train as run
 
-    print(json.dumps(run(config, batch, steps, data, seed), indent=None if json_out else 2))
+    print(json.dumps(run(config, batch, steps, data, seed, diffusion_batch), indent=None if json_out else 2))
 
 
 def infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_steps: int = 10, seed: int = 0,

@@ -113,6 +113,10 @@ class TrainConfig(JsonConfig):
     node_bucket: int = 256  # packed node capacity is rounded up to a multiple of this
     compute_dtype: str = "float32"  # "bfloat16": mixed precision for the encoder's matmuls
     augment: bool = False  # a random lattice symmetry (rotation / flip) per training sample
+    # noise draws per encoded observation: each sample's condition is encoded once and the
+    # noise model is trained on this many (diffusion step, noise) pairs of it (MAR's
+    # "diffusion batch multiplier"); the loss is their mean. 1: one draw, as the paper
+    diffusion_batch: int = 1
     # distillation (``dare-jax distill``): 0 trains on the corpus's actions (behaviour cloning);
     # N > 0 trains the model (the student) to reproduce, from the same initial noise, a
     # teacher's N-step DDIM sample in its own ``ddim_steps``, the encoder frozen at the teacher's
@@ -121,13 +125,16 @@ class TrainConfig(JsonConfig):
 
     def __post_init__(self):
         for name in ("batch_size", "steps", "val_every", "ckpt_every", "log_every", "node_bucket",
-                     "keep_best", "val_batches"):
+                     "keep_best", "val_batches", "diffusion_batch"):
             if getattr(self, name) <= 0:
                 raise DareError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         if self.lr <= 0:
             raise DareError(f"TrainConfig.lr must be positive, got {self.lr}")
         if self.teacher_steps < 0:
             raise DareError(f"TrainConfig.teacher_steps must be 0 (no teacher) or positive, got {self.teacher_steps}")
+        if self.diffusion_batch > 1 and self.teacher_steps > 0:
+            raise DareError("TrainConfig.diffusion_batch applies to behaviour cloning; distillation draws one "
+                            "noise a sample")
         if not 0 <= self.distill_temperature <= 1:
             raise DareError(f"TrainConfig.distill_temperature must lie in [0, 1], got {self.distill_temperature}")
 

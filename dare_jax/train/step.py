@@ -81,30 +81,37 @@ def init_state(params, tc: TrainConfig, key: jax.Array, lr: float | None = None)
 
 
 def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_keys, train: bool,
-                    dtype=jnp.float32):
-    """Loss of each sample of one pack: actions [b, Tp, A], sample_keys [b]."""
+                    dtype=jnp.float32, draws: int = 1):
+    """Loss of each sample of one pack: actions [b, Tp, A], sample_keys [b]. ``draws`` > 1:
+    the mean over that many (diffusion step, noise) pairs per sample, one encoding shared
+    (``TrainConfig.diffusion_batch``); 1 draws exactly as before the option existed."""
     model = DarePolicy(mc, dtype)
     ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
     feats = model.apply({"params": params}, pack, method=DarePolicy.encode)
     cond = feats.reshape(actions.shape[0], mc.obs_horizon, -1)
+    shape = () if draws == 1 else (draws,)
 
     def one(a, c, key):
         k_t, k_n, k_d = jax.random.split(key, 3)
-        k = jax.random.randint(k_t, (), 0, mc.diffusion_steps)
-        eps = jax.random.normal(k_n, a.shape, a.dtype)
-        x = jnp.sqrt(ac[k]) * a + jnp.sqrt(1 - ac[k]) * eps
-        pred = model.apply({"params": params}, x[None], k[None], c[None], train, rngs={"dropout": k_d},
-                           method=DarePolicy.predict_noise)[0]
+        k = jax.random.randint(k_t, shape, 0, mc.diffusion_steps)
+        eps = jax.random.normal(k_n, shape + a.shape, a.dtype)
+        scale = lambda v: v.reshape(shape + (1, 1))  # noqa: E731 - per draw
+        x = scale(jnp.sqrt(ac[k])) * a + scale(jnp.sqrt(1 - ac[k])) * eps
+        xs, ks = x.reshape((-1,) + a.shape), k.reshape(-1)
+        cs = jnp.broadcast_to(c, (xs.shape[0],) + c.shape)
+        pred = model.apply({"params": params}, xs, ks, cs, train, rngs={"dropout": k_d},
+                           method=DarePolicy.predict_noise).reshape(x.shape)
         return jnp.mean((pred - (a if mc.prediction == "sample" else eps)) ** 2)
 
     return jax.vmap(one)(actions, cond, sample_keys)
 
 
-def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True, dtype=jnp.float32):
-    """Mean loss over D packs [D, ...] with actions [D, b, Tp, A]."""
+def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True, dtype=jnp.float32,
+               draws: int = 1):
+    """Mean loss over D packs [D, ...] with actions [D, b, Tp, A] (``draws``: ``per_sample_loss``)."""
     d, b = actions.shape[:2]
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(d * b)).reshape(d, b)
-    losses = vmap_leading(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train, dtype),
+    losses = vmap_leading(lambda g, a, k: per_sample_loss(mc, params, g, a, k, train, dtype, draws),
                           (0, 0, 0))(packs, actions, keys)
     return losses.mean()
 
@@ -158,7 +165,7 @@ def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs
     key = jax.random.fold_in(state.key, state.step)
     dtype = jnp.dtype(tc.compute_dtype)
     if tmc is None:
-        loss_fn = lambda p: batch_loss(mc, p, packs, actions, key, True, dtype)  # noqa: E731
+        loss_fn = lambda p: batch_loss(mc, p, packs, actions, key, True, dtype, tc.diffusion_batch)  # noqa: E731
     else:
         loss_fn = lambda p: batch_distill_loss(mc, tmc, tc, p, teacher, packs, key)  # noqa: E731
     loss, grads = jax.value_and_grad(loss_fn)(state.params)
