@@ -46,6 +46,7 @@ def read_run(run: Path) -> dict:
     try:
         cfg = json.loads(cfg_path.read_text())
         batch = int(cfg["train"]["batch_size"])
+        draws = int(cfg["train"].get("diffusion_batch", 1))
         model = cfg["model"]
     except (ValueError, KeyError, TypeError) as e:
         fail(f"{cfg_path}: not a run config ({type(e).__name__}: {e})")
@@ -65,7 +66,7 @@ def read_run(run: Path) -> dict:
         fail(f"{metrics}: no closed-loop checks (train with --rollout-maps and --rollout-every)")
     points.sort(key=lambda p: p["step"])
     episodes = {p["episodes"] for p in points}
-    return {"run": run.name, "batch": batch, "params": param_count(model), "model": model,
+    return {"run": run.name, "batch": batch, "diffusion_batch": draws, "params": param_count(model), "model": model,
             "episodes": sorted(episodes), "points": points}
 
 
@@ -122,6 +123,8 @@ def main(argv=None) -> None:
         m = r["model"]
         label = (f"{r['run']}: {r['params'] / 1e6:.2f} M params (encoder d {m['d_model']}, "
                  f"noise d {m['noise_d']})")
+        if r["diffusion_batch"] > 1:
+            label += f", {r['diffusion_batch']} noise draws a sample"
         line, = ax.plot(xs, ys, "-", label=label)
         for p, x, y in zip(r["points"], xs, ys):
             if y is None:  # no episode finished: a cross at the top edge
@@ -148,7 +151,7 @@ def main(argv=None) -> None:
     fig.savefig(args.out, dpi=120)
     plt.close(fig)
     summary = {"out": str(args.out), "episodes": n, "reference_m": {k: round(v, 1) for k, v in ref.items()},
-               "runs": [{k: r[k] for k in ("run", "params", "batch", "points")} for r in runs]}
+               "runs": [{k: r[k] for k in ("run", "params", "batch", "diffusion_batch", "points")} for r in runs]}
     print(json.dumps(summary) if args.json else json.dumps(summary, indent=1))
 
 

@@ -402,3 +402,43 @@ def test_a_stop_inside_an_import_is_raised_once_the_import_returns(tmp_path, mon
         signal.signal(signal.SIGALRM, old)
         stop._STOP.clear()
         sys.modules.pop("interrupted_mod", None)
+
+
+def test_tcmalloc_preload_environment():
+    """Where tcmalloc is found, the command re-executes on it once; never when already on an
+    allocator, when told DARE_JAX_MALLOC=system, or when none is installed; a bad value is refused."""
+    from dare_jax.core.errors import DareError
+    from dare_jax.runs.runtime import allocator_in_use, preload_environment
+
+    find = {"tcmalloc_minimal": "libtcmalloc_minimal.so.4"}.get
+    env = preload_environment({"LD_PRELOAD": "libfoo.so", "PATH": "/bin"}, "system", find)
+    assert env["LD_PRELOAD"] == "libtcmalloc_minimal.so.4 libfoo.so" and env["PATH"] == "/bin"
+    assert preload_environment(env, "system", find) is None  # re-executed once already
+    assert preload_environment({}, "tcmalloc", find) is None and preload_environment({}, "jemalloc", find) is None
+    assert preload_environment({"DARE_JAX_MALLOC": "system"}, "system", find) is None
+    assert preload_environment({}, "system", lambda name: None) is None
+    assert preload_environment({}, "system", {"tcmalloc": "libtcmalloc.so.4"}.get)["LD_PRELOAD"] == "libtcmalloc.so.4"
+    with pytest.raises(DareError, match="DARE_JAX_MALLOC='jemalloc': expected tcmalloc or system"):
+        preload_environment({"DARE_JAX_MALLOC": "jemalloc"}, "system", find)
+    maps = "7f00-7f01 r-xp 0 08:01 1 /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4.5.10\n"
+    assert allocator_in_use(maps) == "tcmalloc" and allocator_in_use("/usr/lib/libc.so.6\n") == "system"
+
+
+def test_reexec_on_tcmalloc_keeps_the_pid_and_the_command_line():
+    """The re-executed process is the same PID running the same command line, on tcmalloc
+    where it is installed and on glibc's malloc with DARE_JAX_MALLOC=system."""
+    import ctypes.util
+    import os
+    import subprocess
+    import sys
+
+    if not any(ctypes.util.find_library(n) for n in ("tcmalloc_minimal", "tcmalloc")):
+        pytest.skip("tcmalloc is not installed here (Debian: libtcmalloc-minimal4)")
+    code = ("import os, sys; from dare_jax.runs.runtime import allocator_in_use, reexec_with_tcmalloc; "
+            "reexec_with_tcmalloc(); print(os.getpid(), allocator_in_use(), sys.argv[1:])")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DARE_JAX_MALLOC")}
+    for choice, expect in ((None, "tcmalloc"), ("system", "system")):
+        p = subprocess.Popen([sys.executable, "-c", code, "a", "b"], stdout=subprocess.PIPE, text=True,
+                             env=env if choice is None else {**env, "DARE_JAX_MALLOC": choice})
+        out, _ = p.communicate(timeout=60)
+        assert out.strip().split(None, 2) == [str(p.pid), expect, "['a', 'b']"], out

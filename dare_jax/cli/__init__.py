@@ -101,9 +101,20 @@ def entry() -> None:
 
     An interrupted command leaves through ``os._exit(130)`` once its output is flushed: the
     run's state is on disk by then, and the interpreter's teardown of XLA, with a compile or
-    a prefetch thread still going, is what crashed such exits (134, 139) on a busy machine."""
+    a prefetch thread still going, is what crashed such exits (134, 139) on a busy machine.
+
+    Where tcmalloc is installed, the command first re-executes itself on it (same PID and
+    arguments; ``DARE_JAX_MALLOC=system`` keeps glibc's malloc): see
+    :func:`~dare_jax.runs.runtime.preload_environment`."""
 
     from dare_jax.core.stop import interrupt, stop_requested
+    from dare_jax.runs.runtime import reexec_with_tcmalloc
+
+    try:
+        reexec_with_tcmalloc()
+    except DareError as e:
+        print(f"dare-jax: error: {e}", file=sys.stderr)
+        sys.exit(1)
 
     signal.signal(signal.SIGTERM, interrupt)
     signal.signal(signal.SIGINT, interrupt)

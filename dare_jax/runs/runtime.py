@@ -1,4 +1,5 @@
-"""Process-level settings: CPU devices, the persistent compilation cache, stop signals."""
+"""Process-level settings: the memory allocator, CPU devices, the persistent compilation
+cache, stop signals."""
 
 from __future__ import annotations
 
@@ -10,6 +11,65 @@ import threading
 from pathlib import Path
 
 from dare_jax.core.stop import interrupt
+
+
+ALLOCATOR_ENV = "DARE_JAX_MALLOC"  # "system": keep the C library's malloc; unset or "tcmalloc": preload it
+TCMALLOC = ("tcmalloc_minimal", "tcmalloc")  # library names, as ctypes.util.find_library takes them
+_PRELOADED = "DARE_JAX_MALLOC_PRELOADED"  # set in the re-executed process: never exec twice
+
+
+def allocator_in_use(maps: str | None = None) -> str:
+    """The malloc this process runs on, from its mapped libraries: tcmalloc, jemalloc or system."""
+    if maps is None:
+        try:
+            maps = Path("/proc/self/maps").read_text()
+        except OSError:
+            return "system"
+    for name in ("tcmalloc", "jemalloc"):
+        if f"lib{name}" in maps:
+            return name
+    return "system"
+
+
+def preload_environment(environ: dict[str, str], in_use: str, find=None) -> dict[str, str] | None:
+    """The environment to re-execute ``dare-jax`` in so that it runs on tcmalloc, or None to go
+    on as it is: already on another allocator, ``DARE_JAX_MALLOC=system``, re-executed once
+    already, or no tcmalloc installed (Debian/Ubuntu: ``libtcmalloc-minimal4``).
+
+    Why: XLA's CPU executables allocate and free their large temporaries on every call, and
+    glibc's malloc hands such blocks back to the kernel and faults them in again each time;
+    tcmalloc keeps them, and a ``cpu`` training step takes about two thirds of the time."""
+    choice = environ.get(ALLOCATOR_ENV, "tcmalloc").strip().lower()
+    if choice not in ("tcmalloc", "system"):
+        from dare_jax.core.errors import DareError
+
+        raise DareError(f"{ALLOCATOR_ENV}={environ[ALLOCATOR_ENV]!r}: expected tcmalloc or system")
+    if choice == "system" or in_use != "system" or environ.get(_PRELOADED):
+        return None
+    if find is None:
+        import ctypes.util
+
+        find = ctypes.util.find_library
+    lib = next((found for name in TCMALLOC if (found := find(name))), None)
+    if lib is None:
+        return None
+    env = dict(environ)
+    env["LD_PRELOAD"] = " ".join(x for x in (lib, environ.get("LD_PRELOAD", "")) if x)
+    env[_PRELOADED] = "1"
+    env.setdefault("TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD", str(1 << 60))  # no "large alloc" lines on stderr
+    return env
+
+
+def reexec_with_tcmalloc() -> None:
+    """Replace this process (same PID, same command line) by one running on tcmalloc, where
+    :func:`preload_environment` says so; Linux only, before anything else has run."""
+    if not sys.platform.startswith("linux"):
+        return
+    env = preload_environment(dict(os.environ), allocator_in_use())
+    if env is not None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
 
 
 def configure_cpu_devices() -> None:
