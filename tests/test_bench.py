@@ -35,6 +35,9 @@ def test_bench_stream_times_the_same_episodes_both_ways():
         assert res[way]["wall_s"] > 0 and res[way]["episodes_per_hour"] > 0
     b, st = res["batched"]["wall_s"], res["streamed"]["wall_s"]  # rounded to 10 ms
     assert (b - 0.005) / (st + 0.005) <= res["speedup"] <= (b + 0.005) / max(st - 0.005, 1e-9)
+    # no more episodes than slots: the warm-up's extra episode is one of the timed ones again
+    res = bench_stream("nearest", batch=2, episodes=2, maps="generated:3:0", max_steps=8, cfg=TINY)
+    assert res["episodes"] == 2 and 0 < res["mean_steps"] <= 8
 
 
 @pytest.mark.slow  # three compiles of a whole RL iteration: ~2 min on 2 cores

@@ -148,8 +148,10 @@ def bench_stream(planner_name: str = "optimal", batch: int = 16, episodes: int =
     cfg, setup = _episodes(maps, episodes, max_steps, seed, cfg or EnvConfig())
     planner = get_planner(planner_name, cfg)
 
-    t0 = time.perf_counter()  # compile: every program the stream calls (a start, the steps, a refill)
-    for _ in stream(planner, setup, batch + 1, cfg, 1, batch, record_graph=False):
+    t0 = time.perf_counter()  # compile: every program the stream calls (a start, the steps, a refill),
+    # on batch + 1 episodes taken in turn from the timed ones (there may be fewer of those)
+    for _ in stream(planner, lambda pos: setup(np.asarray(pos) % episodes), batch + 1, cfg, 1, batch,
+                    record_graph=False):
         pass
     pad = -(-episodes // batch) * batch
     idx = np.arange(pad) % episodes
