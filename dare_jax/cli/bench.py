@@ -19,6 +19,14 @@ from dare_jax.core.jsonsafe import finite_or_none
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def emit(res: dict, json_out: bool) -> None:
+    """Print a bench's result with the malloc it ran on (``allocator``: tcmalloc or system)."""
+    from dare_jax.runs.runtime import allocator_in_use
+
+    res = {**res, "allocator": res.get("allocator", allocator_in_use())}
+    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
+
+
 def env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
         json_out: Annotated[bool, tyro.conf.arg(name="json")] = False,
         maps: str = "generated:512:0", seed: int = 0, repeats: int = 3) -> None:
@@ -31,7 +39,7 @@ def env(batch: tuple[int, ...] = (1, 64, 512), steps: int = 20,
     from dare_jax.evaluation.bench import bench_env as run
 
     res = run(batch_sizes=batch, steps=steps, maps=maps, seed=seed, repeats=repeats)
-    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
+    emit(res, json_out)
 
 
 def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps: str = "generated:64:0",
@@ -42,7 +50,7 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
 
     res = run(planners=tuple(p for p in planners.split(",") if p), batch=batch, maps=maps,
               max_steps=max_steps, seed=seed)
-    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
+    emit(res, json_out)
 
 
 def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episodes: int = 32,
@@ -84,7 +92,7 @@ def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episo
            "best_batch": best["batch"], "best_workers": best["workers"], "mean_steps": best["mean_steps"],
            "results": rows, "workers": par,
            "authors_reference": {"episodes_per_hour_two_processes": 69, "s_per_planning_step": 1.25}}
-    print(json.dumps(out, indent=None if json_out else 2))
+    emit(out, json_out)
 
 
 def rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, maps: str | None = None,
@@ -95,7 +103,7 @@ def rl(config: str = "cpu", n_envs: tuple[int, ...] = (8, 64), iters: int = 5, m
     ``--pre-iters`` untimed collection iterations."""
     from dare_jax.rl.bench import bench_rl as run
 
-    print(json.dumps(run(config, n_envs, iters, maps, seed, pre_iters), indent=None if json_out else 2))
+    emit(run(config, n_envs, iters, maps, seed, pre_iters), json_out)
 
 
 def one_thread() -> None:
@@ -143,7 +151,7 @@ def onboard(weights: str | None = None, config: str = "paper",
     res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed,
               teacher=teacher, teacher_steps=teacher_steps, votes=votes, noise_layers=noise_layers)
     res["threads"] = {v: os.environ.get(v) for v in THREAD_VARIABLES}
-    print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
+    emit(res, json_out)
 
 
 def train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None, seed: int = 0,
@@ -155,7 +163,7 @@ def train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | No
     """
     from dare_jax.train.bench import bench_train as run
 
-    print(json.dumps(run(config, batch, steps, data, seed, diffusion_batch), indent=None if json_out else 2))
+    emit(run(config, batch, steps, data, seed, diffusion_batch), json_out)
 
 
 def infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_steps: int = 10, seed: int = 0,
@@ -163,4 +171,4 @@ def infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_steps: 
     """One planning call through jit (new-frame encoder + DDIM), batch 1 and 256."""
     from dare_jax.train.bench import bench_infer as run
 
-    print(json.dumps(run(config, batch, ddim_steps, seed=seed), indent=None if json_out else 2))
+    emit(run(config, batch, ddim_steps, seed=seed), json_out)
