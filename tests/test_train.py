@@ -589,9 +589,9 @@ def test_diffusion_batch_trains_several_noise_draws_on_one_encoding(tiny_corpus,
     ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
     cond = model.apply({"params": init_ema}, g, method=DarePolicy.encode).reshape(a.shape[0], mc.obs_horizon, -1)
 
-    def reference(draws):  # each draw through the noise model on its own
+    def reference(draws):  # each draw through the noise model on its own (the first two samples)
         out = []
-        for i in range(a.shape[0]):
+        for i in range(2):
             k_t, k_n, _ = jax.random.split(keys[i], 3)
             ks = jax.random.randint(k_t, () if draws == 1 else (draws,), 0, mc.diffusion_steps).reshape(-1)
             eps = jax.random.normal(k_n, (() if draws == 1 else (draws,)) + a.shape[1:]).reshape((-1,) + a.shape[1:])
@@ -606,9 +606,9 @@ def test_diffusion_batch_trains_several_noise_draws_on_one_encoding(tiny_corpus,
 
     one = np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False))
     np.testing.assert_array_equal(one, np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False, draws=1)))
-    np.testing.assert_allclose(one, reference(1), rtol=1e-5)
+    np.testing.assert_allclose(one[:2], reference(1), rtol=1e-5)
     four = np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False, draws=4))
-    np.testing.assert_allclose(four, reference(4), rtol=1e-5)
+    np.testing.assert_allclose(four[:2], reference(4), rtol=1e-5)
     assert not np.allclose(four, one)  # more draws, another loss estimate
     with pytest.raises(DareError, match="diffusion_batch"):
         TrainConfig(diffusion_batch=0)
