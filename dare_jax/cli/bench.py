@@ -23,7 +23,7 @@ def emit(res: dict, json_out: bool) -> None:
     """Print a bench's result with the malloc it ran on (``allocator``: tcmalloc or system)."""
     from dare_jax.runs.runtime import allocator_in_use
 
-    res = {**res, "allocator": res.get("allocator", allocator_in_use())}
+    res = {**res, "allocator": allocator_in_use()}
     print(json.dumps(finite_or_none(res), indent=None if json_out else 2))
 
 

@@ -10,6 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
+from dare_jax.core.errors import DareError
 from dare_jax.core.stop import interrupt
 
 
@@ -41,8 +42,6 @@ def preload_environment(environ: dict[str, str], in_use: str, find=None) -> dict
     tcmalloc keeps them, and a ``cpu`` training step takes about two thirds of the time."""
     choice = environ.get(ALLOCATOR_ENV, "tcmalloc").strip().lower()
     if choice not in ("tcmalloc", "system"):
-        from dare_jax.core.errors import DareError
-
         raise DareError(f"{ALLOCATOR_ENV}={environ[ALLOCATOR_ENV]!r}: expected tcmalloc or system")
     if choice == "system" or in_use != "system" or environ.get(_PRELOADED):
         return None
@@ -139,8 +138,6 @@ def maybe_initialize_distributed() -> bool:
     if os.environ.get("DARE_JAX_DISTRIBUTED", "") not in ("1", "true", "yes"):
         return False
     import jax
-
-    from dare_jax.core.errors import DareError
 
     given = {v: os.environ[v] for v in DISTRIBUTED_VARS if os.environ.get(v)}
     kw = {}

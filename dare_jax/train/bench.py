@@ -49,7 +49,7 @@ def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: st
 
     cap = capacity_for(max(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()) for b in raw), tc.node_bucket, cfg)
     batches = [pack_batch(b, cfg, n_dev, tc.node_bucket, cap) for b in raw]
-    from dare_jax.runs.runtime import allocator_in_use, batch_sharding
+    from dare_jax.runs.runtime import batch_sharding
     from dare_jax.train.loop import device_putter
 
     put = device_putter(batch_sharding())
@@ -67,7 +67,7 @@ def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: st
     dt = (time.perf_counter() - t) / steps
     nodes = float(np.mean([b["node_mask"].sum(-1).mean() for b in raw]))
     return {"bench": "train", "config": config, "params": count_params(jax.tree_util.tree_map(lambda x: x[0], states.params)),
-            "batch": batch, "diffusion_batch": diffusion_batch, "allocator": allocator_in_use(), "devices": n_dev,
+            "batch": batch, "diffusion_batch": diffusion_batch, "devices": n_dev,
             "device_kind": jax.devices()[0].device_kind,
             "mean_nodes_per_graph": round(nodes, 1), "capacity_rows": cap,
             "s_per_step": round(dt, 4), "samples_per_s": round(batch / dt, 2), "first_step_s": round(compile_s, 1),

@@ -95,8 +95,7 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
         k_t, k_n, k_d = jax.random.split(key, 3)
         k = jax.random.randint(k_t, shape, 0, mc.diffusion_steps)
         eps = jax.random.normal(k_n, shape + a.shape, a.dtype)
-        scale = lambda v: v.reshape(shape + (1, 1))  # noqa: E731 - per draw
-        x = scale(jnp.sqrt(ac[k])) * a + scale(jnp.sqrt(1 - ac[k])) * eps
+        x = jnp.sqrt(ac[k])[..., None, None] * a + jnp.sqrt(1 - ac[k])[..., None, None] * eps
         xs, ks = x.reshape((-1,) + a.shape), k.reshape(-1)
         cs = jnp.broadcast_to(c, (xs.shape[0],) + c.shape)
         pred = model.apply({"params": params}, xs, ks, cs, train, rngs={"dropout": k_d},
