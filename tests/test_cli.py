@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -442,3 +444,48 @@ def test_reexec_on_tcmalloc_keeps_the_pid_and_the_command_line():
                              env=env if choice is None else {**env, "DARE_JAX_MALLOC": choice})
         out, _ = p.communicate(timeout=60)
         assert out.strip().split(None, 2) == [str(p.pid), expect, "['a', 'b']"], out
+
+
+RECIPE = Path(__file__).resolve().parents[1] / "experiments" / "recipes" / "dare_cpu.sh"
+
+
+@pytest.mark.parametrize("smoke", ["", "1"])
+def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, smoke):
+    """Every command of the shipped files' recipe parses with today's flags (and their ranges),
+    and every file a command reads is made by an earlier command of the recipe (the authors'
+    maps are its one outside input); the steps are the corpus, training, DAgger, export and
+    distillation, in that order."""
+    import inspect
+    import shlex
+    import subprocess
+
+    import dare_jax.cli as cli
+    from dare_jax.cli.flags import check
+
+    out = subprocess.run(["bash", str(RECIPE), str(tmp_path / "r")], capture_output=True, text=True, check=True,
+                         env={**os.environ, "DARE_RECIPE_DRY_RUN": "1", "DARE_RECIPE_SMOKE": smoke,
+                              "DARE_MAPS_DIR": "maps"}).stdout
+    calls = []
+
+    def recorded(fn):
+        def run(*args, **kwargs):
+            bound = inspect.signature(fn).bind(*args, **kwargs).arguments
+            for name, value in bound.items():
+                check(name, value)
+            calls.append((fn.__name__, bound))
+        return functools.wraps(fn)(run)
+
+    monkeypatch.setattr(cli, "checked", recorded)
+    monkeypatch.setattr(cli, "_setup", lambda command: None)
+    for line in out.splitlines():
+        words = shlex.split(line)
+        assert words[0] == "dare-jax" and cli.main(words[1:]) == 0, line
+    assert [c[0] for c in calls] == ["demos", "train", "export", "demos", "train", "export", "distill", "export"]
+    made = set()
+    for name, args in calls:
+        reads = [*args.get("data", ()), args.get("init"), args.get("takeover"), args.get("run"), args.get("teacher")]
+        for path in filter(None, reads):
+            assert str(path) in made, f"{name} reads {path}, which no earlier step makes"
+        assert name == "export" or args.get("resume", name == "demos"), f"{name} does not resume"
+        made.add(str(args["out"]))
+    capsys.readouterr()

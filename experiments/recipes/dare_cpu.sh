@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# The recipe of the shipped DARE files, from the authors' train maps to the two .npz files:
+# the teacher (data/dare_cpu.npz: 10 DDIM steps) and its distilled one-step student
+# (data/dare_cpu_1step.npz, the onboard default).
+#
+#   experiments/recipes/dare_cpu.sh FOLDER
+#
+# FOLDER holds everything the recipe writes (corpora/, runs/, weights/); keep it outside the
+# repository. The recipe is resumable: run the same line again after a stop and it skips the
+# steps that finished and continues the one that stopped (corpora and trainings resume
+# exactly where they were saved). Each run of a step, finished or stopped, appends its wall
+# time to FOLDER/times.tsv; the last line printed is their total.
+#
+# The settings are those the studies in docs/experiments measured (diffusion-batch.md,
+# dagger.md, distillation.md). The corpora leave out the first 200 train maps: the stand-ins
+# (maps 1-100) and the tuning maps (101-200) stay unseen.
+#
+# Environment: DARE_MAPS_DIR the folder of the authors' maps (default
+# ../shared/dare_maps/train); DARE_JAX the command (default dare-jax);
+# DARE_RECIPE_DRY_RUN=1 prints the commands instead of running them;
+# DARE_RECIPE_SMOKE=1 runs the same steps at a toy scale (the `test` preset, a few episodes
+# and steps: a few minutes) to check the chain before the hours of the real one.
+set -euo pipefail
+
+R=${1:?usage: experiments/recipes/dare_cpu.sh FOLDER (rerun the same line to resume)}
+M=${DARE_MAPS_DIR:-../shared/dare_maps/train}
+DARE=${DARE_JAX:-dare-jax}
+DRY=${DARE_RECIPE_DRY_RUN:-}
+
+if [[ -z $DRY ]]; then
+    [[ -d $M ]] || { echo "dare_cpu.sh: DARE_MAPS_DIR $M is not a folder of maps" >&2; exit 1; }
+    mkdir -p "$R/done" "$R/weights"
+fi
+
+# step NAME ARGS...: `dare-jax ARGS...` once; a rerun skips it when FOLDER/done/NAME exists.
+step() {
+    local name=$1 t0=$SECONDS
+    shift
+    if [[ -n $DRY ]]; then
+        echo "dare-jax $*"
+        return
+    fi
+    if [[ -e $R/done/$name ]]; then
+        echo "recipe: $name already done"
+        return
+    fi
+    echo "recipe: $name: dare-jax $*"
+    local rc=0
+    "$DARE" "$@" || rc=$?
+    printf '%s\t%d\t%s\n' "$name" $((SECONDS - t0)) "$([[ $rc == 0 ]] && echo done || echo "stopped ($rc)")" \
+        >> "$R/times.tsv"
+    [[ $rc == 0 ]] || exit "$rc"
+    touch "$R/done/$name"
+}
+
+CONFIG=cpu EPISODES=2400 BC_STEPS=16000 DAGGER_EPISODES=640 FT_STEPS=4000 DISTILL_STEPS=4000
+BC_CHECKS=4000 FT_CHECKS=2000 WORKERS=2
+if [[ -n ${DARE_RECIPE_SMOKE:-} ]]; then
+    CONFIG=test EPISODES=8 BC_STEPS=20 DAGGER_EPISODES=4 FT_STEPS=10 DISTILL_STEPS=10 BC_CHECKS=0 FT_CHECKS=0
+fi
+
+# the sampler the shipped files plan with: the majority hop of 5 samples, initial noise x 0.5,
+# temperature 1 from a node's 3rd visit
+SAMPLER="--votes 5 --temperature 0.5 --hot-after 3"
+TRAIN_SET="prediction=sample augment=true diffusion_batch=4"
+
+# 1. the ground-truth corpus: 2400 episodes on train maps 201-4000, random starts
+step corpus demos --maps "$M" --skip-maps 200 --episodes $EPISODES --seed 0 --max-steps 256 --workers $WORKERS \
+    --out "$R/corpora/expert"
+# 2. behaviour cloning from scratch: 16000 steps of 64 samples, four diffusion draws a sample
+step bc train --data "$R/corpora/expert" --out "$R/runs/bc" --config $CONFIG --seed 0 --steps $BC_STEPS \
+    --rollout-every $BC_CHECKS --resume --set $TRAIN_SET
+step bc-export export "$R/runs/bc" --out "$R/weights/bc.npz" --which latest $SAMPLER
+# 3. one DAgger round: the cloned policy drives 1..96 steps, the ground-truth planner finishes
+#    each episode and only its steps are stored; fine-tune on both corpora
+step dagger-corpus demos --maps "$M" --skip-maps 200 --episodes $DAGGER_EPISODES --seed 1 --max-steps 256 --workers $WORKERS \
+    --first-episode 100000 --takeover "$R/weights/bc.npz" --takeover-max 96 --out "$R/corpora/dagger"
+step dagger train --data "$R/corpora/expert" "$R/corpora/dagger" --out "$R/runs/dagger" --config $CONFIG --seed 0 \
+    --steps $FT_STEPS --lr 0.00025 --rollout-every $FT_CHECKS --init "$R/weights/bc.npz" --resume \
+    --set $TRAIN_SET warmup_steps=50
+# 4. the teacher file, with the sampler defaults
+step teacher-export export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --which latest $SAMPLER
+# 5. the one-step student: the teacher's encoder (frozen) and one of its four noise-model layers
+step distill distill "$R/weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 \
+    --data "$R/corpora/expert" --out "$R/runs/student" --config $CONFIG --seed 0 --steps $DISTILL_STEPS --resume
+step student-export export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER
+
+if [[ -z $DRY ]]; then
+    awk -F'\t' '{s += $2} END {printf "recipe: done; %.2f h in all (times.tsv)\n", s / 3600}' \
+        "$R/times.tsv"
+fi
