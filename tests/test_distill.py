@@ -57,6 +57,14 @@ def test_the_loss_is_zero_for_a_student_that_samples_as_its_teacher(teacher):
     assert float(jnp.max(same)) < 1e-10
     other = fresh_params(tmc, TINY, seed=9)
     assert float(jnp.min(distill_loss(tmc, tmc, tc, other, tparams, g, keys))) > 1e-4
+    # with a trained encoder the features' error joins the loss: still 0 for the teacher itself
+    tc_f = dataclasses.replace(tc, distill_features=1.0)
+    assert float(jnp.max(distill_loss(tmc, tmc, tc_f, tparams, tparams, g, keys))) < 1e-10
+    leaves, tree = jax.tree_util.tree_flatten(tparams["encoder"])
+    noisy = [x + 0.1 * jax.random.normal(jax.random.key(i), x.shape) for i, x in enumerate(leaves)]
+    moved = {**tparams, "encoder": jax.tree_util.tree_unflatten(tree, noisy)}  # other features, same noise model
+    assert float(jnp.max(distill_loss(tmc, tmc, tc, moved, tparams, g, keys))) < 1e-10  # frozen: the teacher's features
+    assert float(jnp.min(distill_loss(tmc, tmc, tc_f, moved, tparams, g, keys))) > 1e-3
 
 
 def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_corpus, teacher, tmp_path):
@@ -186,3 +194,44 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
                         "--out", str(tmp_path / "more"), "--config", "test", "--noise-layers", "3"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr and "--noise-layers 3" in r.stderr
+
+
+def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, teacher, tmp_path):
+    """``--encoder-layers``: the student's encoder keeps some of its teacher's layers and
+    trains (on the sample loss and its features' error); it exports, plans on the NumPy
+    planner with that many layers, and its card's command and cell say so. A frozen thinner
+    encoder, or more layers than the teacher's, is refused."""
+    from dare_jax.model.export import load_weights as load_file
+    from dare_jax.onboard.planner import OnboardPlanner
+    from dare_jax.train.weights import load_run_params, load_weights
+
+    tmc, tparams, _ = load_weights(teacher, TINY)
+    assert tmc.enc_layers == 2
+    run = tmp_path / "enc"
+    train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=STEPS, overrides={**FAST, "enc_layers": 1},
+          progress=False, teacher=str(teacher))
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["model"]["enc_layers"] == 1 and cfg["train"]["distill_features"] == 1.0
+    mc, student, _ = load_run_params(run, TINY, which="latest")
+    assert mc.enc_layers == 1 and "layer1" not in student["encoder"]
+    assert any(not np.array_equal(a, b) for a, b in zip(_leaves(tparams["encoder"]["layer0"]),
+                                                        _leaves(student["encoder"]["layer0"])))
+    recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in recs if r["kind"] == "train")
+    out = tmp_path / "enc.npz"
+    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(run), "--out", str(out)], check=True,
+                   capture_output=True)
+    assert load_file(out, TINY)[0].enc_layers == 1
+    planner = OnboardPlanner.from_file(out, seed=0)
+    assert len(planner.policy.encoder.layers) == 1
+    card = out.with_suffix(".md").read_text()
+    assert "--teacher-steps 5 --encoder-layers 1 --data" in card and "distill_features" not in card
+    assert "its encoder trained" in card and "its 1 encoder layer started as the teacher's layer 0 of 2" in card
+
+    with pytest.raises(DareError, match="distill_features must be positive"):
+        train("test", [tiny_corpus], [RunSpec(tmp_path / "frozen", 0, 1e-3)], steps=STEPS,
+              overrides={**FAST, "enc_layers": 1, "distill_features": 0.0}, progress=False, teacher=str(teacher))
+    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(teacher), "--data", str(tiny_corpus),
+                        "--out", str(tmp_path / "more"), "--config", "test", "--encoder-layers", "3"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr and "--encoder-layers 3" in r.stderr

@@ -88,7 +88,8 @@ def _run_one(config: str, data: list[Path], out: Path, seed: int, lr: float | No
 
 def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="TEACHER")]], data: list[Path],
             out: Path, ddim_steps: int = 1,
-            teacher_steps: int | None = None, noise_layers: int | None = None, config: Preset = "cpu", steps: int | None = 2000, seed: int = 0,
+            teacher_steps: int | None = None, noise_layers: int | None = None, encoder_layers: int | None = None,
+            config: Preset = "cpu", steps: int | None = 2000, seed: int = 0,
             resume: bool = False, lr: float | None = None, batch: int | None = None, stop_at: int | None = None,
             rollout_maps: str | None = None, rollout_every: int | None = None, set: tuple[str, ...] = ()) -> None:
     """Distil a DARE weights file (the teacher) into a few-step student; resumable with ``--resume``.
@@ -101,7 +102,11 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
     [``distill_temperature``, 1] (``--set distill_temperature=0.5``, the default), so the
     student also follows the teacher at lower sampling temperatures. With ``--noise-layers N``
     the student's noise model has N of the teacher's layers (evenly spaced, first and last
-    kept: ``core.model_config.student_layers``), a smaller and faster sampler. A training run in
+    kept: ``core.model_config.student_layers``), a smaller and faster sampler. With
+    ``--encoder-layers N`` the student's encoder keeps N of the teacher's encoder layers (chosen
+    alike) and trains: it conditions the student's samples, and the loss adds the relative
+    squared error of its belief features against the teacher's (weight ``--set
+    distill_features=W``, 1 by default), a faster encoder for the robot. A training run in
     every other way (``train``): its folder, checkpoints, logs and closed-loop checks;
     export the student with ``dare-jax export OUT`` (it takes the teacher's votes,
     temperature and hot-after unless given others).
@@ -113,6 +118,8 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
         ddim_steps: the student's DDIM steps.
         teacher_steps: the teacher's DDIM steps for the targets (unset: its own).
         noise_layers: the student's noise-model layers, 1 to the teacher's (unset: the teacher's).
+        encoder_layers: the student's encoder layers, 1 to the teacher's (unset: the teacher's,
+            frozen).
         config: the training preset (optimiser, batch, logging); the model is the teacher's.
         steps: training steps of the schedule.
         seed: seed of the data order and the noise.
@@ -129,6 +136,8 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
         overrides["teacher_steps"] = teacher_steps
     if noise_layers is not None:  # unset: the teacher's
         overrides["noise_layers"] = noise_layers
+    if encoder_layers is not None:
+        overrides["enc_layers"] = encoder_layers
     _run_one(config, data, out, seed, lr, batch, rollout_every, overrides, steps=steps, resume=resume,
              stop_at=stop_at, rollout_maps=rollout_maps, teacher=teacher)
 

@@ -79,11 +79,12 @@ class ModelConfig(JsonConfig):
 
 
 
-def student_layers(have: int, want: int) -> list[int]:
-    """The teacher's noise-model layers a distilled student of ``want`` of its ``have`` layers
-    starts from, in order: evenly spaced, the first and (for two or more) the last kept."""
+def student_layers(have: int, want: int, what: str = "noise-model") -> list[int]:
+    """The teacher's layers (of the noise model, or of the encoder: ``what``) a distilled
+    student of ``want`` of its ``have`` layers starts from, in order: evenly spaced, the first
+    and (for two or more) the last kept."""
     if not 1 <= want <= have:
-        raise DareError(f"a student has 1 to {have} noise-model layers (its teacher's), not {want}")
+        raise DareError(f"a student has 1 to {have} {what} layers (its teacher's), not {want}")
     if want == 1:
         return [0]
     return [round(i * (have - 1) / (want - 1)) for i in range(want)]
@@ -122,6 +123,10 @@ class TrainConfig(JsonConfig):
     # teacher's N-step DDIM sample in its own ``ddim_steps``, the encoder frozen at the teacher's
     teacher_steps: int = 0
     distill_temperature: float = 0.5  # the initial noise's scale is drawn uniformly from [this, 1]
+    # distillation with a trained encoder: > 0 trains the student's encoder (a student with
+    # fewer encoder layers than its teacher needs it) on the sample loss plus this weight times
+    # the relative squared error of its belief features against the teacher's; 0 freezes it
+    distill_features: float = 0.0
 
     def __post_init__(self):
         for name in ("batch_size", "steps", "val_every", "ckpt_every", "log_every", "node_bucket",
@@ -137,6 +142,14 @@ class TrainConfig(JsonConfig):
                             "noise a sample")
         if not 0 <= self.distill_temperature <= 1:
             raise DareError(f"TrainConfig.distill_temperature must lie in [0, 1], got {self.distill_temperature}")
+        if self.distill_features < 0 or (self.distill_features > 0 and self.teacher_steps == 0):
+            raise DareError(f"TrainConfig.distill_features must be 0, or positive in a distillation (it weighs "
+                            f"the student's feature error against its teacher's), got {self.distill_features}")
+
+    @property
+    def encoder_frozen(self) -> bool:
+        """A distillation whose student keeps its teacher's encoder, without updates."""
+        return self.teacher_steps > 0 and self.distill_features == 0
 
 
 

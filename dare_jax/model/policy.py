@@ -127,16 +127,22 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
 
 def thin_params(params: dict, have: ModelConfig, want: ModelConfig) -> dict:
     """``params`` of config ``have`` as a model of config ``want``, which may only have fewer
-    noise-model layers: the student's layer i is the teacher's layer ``student_layers(...)[i]``,
-    everything else (encoder, embeddings, condition MLP, head) is the teacher's."""
+    noise-model and/or encoder layers: the student's layer i of each is the teacher's layer
+    ``student_layers(...)[i]``; everything else (embeddings, the encoder's robot
+    cross-attention, the condition MLP, the head) is the teacher's."""
+    thinned = {"noise_layers": "noise", "enc_layers": "encoder"}
     diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
-    if diff - {"noise_layers"}:
-        raise DareError("a thinned model differs from its teacher only in noise_layers, not in "
-                        + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff - {"noise_layers"})))
-    keep = student_layers(have.noise_layers, want.noise_layers)
-    noise = {k: v for k, v in params["noise"].items() if not k.startswith("layer")}
-    noise.update({f"layer{i}": params["noise"][f"layer{j}"] for i, j in enumerate(keep)})
-    return {**params, "noise": noise}
+    if diff - set(thinned):
+        raise DareError("a thinned model differs from its teacher only in noise_layers and enc_layers, not in "
+                        + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff - set(thinned))))
+    out = dict(params)
+    for field, part in thinned.items():
+        keep = student_layers(getattr(have, field), getattr(want, field),
+                              "noise-model" if part == "noise" else "encoder")
+        sub = {k: v for k, v in params[part].items() if not k.startswith("layer")}
+        sub.update({f"layer{i}": params[part][f"layer{j}"] for i, j in enumerate(keep)})
+        out[part] = sub
+    return out
 
 
 def count_params(params) -> int:

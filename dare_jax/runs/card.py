@@ -46,6 +46,8 @@ def _changed(cfg: dict) -> str:
     mc, tc = preset(cfg["preset"])
     if cfg.get("teacher"):
         want = {k: v for k, v in tc.to_dict().items() if k not in ("teacher_steps",)}
+        if cfg["model"]["enc_layers"] < cfg["teacher"]["model"]["enc_layers"]:
+            want["distill_features"] = 1.0  # the default of a student with a thinner encoder
         have = dict(cfg["train"])
     else:
         want = {**mc.to_dict(), **tc.to_dict()}
@@ -64,14 +66,27 @@ def _changed(cfg: dict) -> str:
     return flags
 
 
-def _thinned_note(layers: int, teacher_layers: int) -> str:
-    """How a student with fewer noise-model layers than its teacher started (empty if it has as many)."""
+def _thinned_note(layers: int, teacher_layers: int, what: str = "noise-model") -> str:
+    """How a student with fewer noise-model (or encoder: ``what``) layers than its teacher
+    started (empty if it has as many)."""
     if layers == teacher_layers:
         return ""
-    kept = student_layers(teacher_layers, layers)
+    kept = student_layers(teacher_layers, layers, what)
     plural = "s" if layers != 1 else ""
-    return (f"; its {layers} noise-model layer{plural} started as the teacher's layer{plural} "
+    return (f"; its {layers} {what} layer{plural} started as the teacher's layer{plural} "
             f"{', '.join(map(str, kept))} of {teacher_layers}")
+
+
+def _distilled_note(cfg: dict) -> str:
+    """The card's "distilled from" cell: the targets, the encoder (frozen, or trained with
+    the feature term) and the layers a thinner student started from."""
+    mc, tmc, tc = cfg["model"], cfg["teacher"]["model"], cfg["train"]
+    feats = tc.get("distill_features", 0.0)
+    enc = "its encoder, frozen" if not feats else \
+        f"its encoder trained, the loss adding {feats:g} x its belief features' relative squared error"
+    return (f"`{cfg['teacher']['path']}` (`dare-jax distill`: its {tc['teacher_steps']}-step DDIM samples from "
+            f"the same noise; {enc}" + _thinned_note(mc["enc_layers"], tmc["enc_layers"], "encoder")
+            + _thinned_note(mc["noise_layers"], tmc["noise_layers"]) + ")")
 
 
 def _train_command(cfg: dict, run) -> str:
@@ -79,9 +94,9 @@ def _train_command(cfg: dict, run) -> str:
     if cfg.get("teacher"):
         head = (f"dare-jax distill {cfg['teacher']['path']} --ddim-steps {cfg['model']['ddim_steps']} "
                 f"--teacher-steps {cfg['train']['teacher_steps']}")
-        layers = cfg["model"]["noise_layers"]
-        if layers != cfg["teacher"]["model"]["noise_layers"]:
-            head += f" --noise-layers {layers}"
+        for field, flag in (("noise_layers", "--noise-layers"), ("enc_layers", "--encoder-layers")):
+            if cfg["model"][field] != cfg["teacher"]["model"][field]:
+                head += f" {flag} {cfg['model'][field]}"
     else:
         head = "dare-jax train"
     return (f"{head} --data {' '.join(cfg['data'])} --out {run} --config {cfg['preset']} --seed {cfg['seed']}"
@@ -200,9 +215,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| samples seen | {meta['step'] * tc['batch_size']}"
         f"{' (this run; plus those of the model it started from)' if cfg.get('init') or cfg.get('teacher') else ''} |",
         *([f"| initialised from | `{cfg['init']}` (`train --init`: fine-tuned) |"] if cfg.get("init") else []),
-        *([f"| distilled from | `{cfg['teacher']['path']}` (`dare-jax distill`: its {tc['teacher_steps']}-step DDIM "
-           f"samples from the same noise; its encoder, frozen"
-           + _thinned_note(mc["noise_layers"], cfg["teacher"]["model"]["noise_layers"]) + ") |"] if cfg.get("teacher") else []),
+        *([f"| distilled from | {_distilled_note(cfg)} |"] if cfg.get("teacher") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
         f"| validation loss (EMA) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"

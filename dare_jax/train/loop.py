@@ -393,18 +393,26 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
         if init:
             raise DareError("a distillation run starts from its teacher: leave out --init")
         tea = load_teacher(teacher, cfg)
-        mc, tc = configs(config, {"prediction": "sample", "teacher_steps": tea.mc.ddim_steps, **(overrides or {})},
+        thinner = int((overrides or {}).get("enc_layers", tea.mc.enc_layers)) < tea.mc.enc_layers
+        mc, tc = configs(config, {"prediction": "sample", "teacher_steps": tea.mc.ddim_steps,
+                                  **({"distill_features": 1.0} if thinner else {}), **(overrides or {})},
                          steps, model=tea.mc)
         if not 0 < tc.teacher_steps <= tea.mc.diffusion_steps:
             raise DareError(f"teacher_steps must lie in 1..{tea.mc.diffusion_steps} (the teacher's diffusion "
                             f"steps), got {tc.teacher_steps}")
         for f in dataclasses.fields(ModelConfig):
-            if f.name not in ("ddim_steps", "prediction", "noise_layers") and getattr(mc, f.name) != getattr(tea.mc, f.name):
+            if f.name not in ("ddim_steps", "prediction", "noise_layers", "enc_layers") and \
+                    getattr(mc, f.name) != getattr(tea.mc, f.name):
                 raise DareError(f"a student keeps its teacher's model except ddim_steps, prediction and fewer "
-                                f"noise_layers: {f.name} {getattr(tea.mc, f.name)} -> {getattr(mc, f.name)}")
-        if not 1 <= mc.noise_layers <= tea.mc.noise_layers:
-            raise DareError(f"--noise-layers {mc.noise_layers}: a student has 1 to {tea.mc.noise_layers} noise-model "
-                            f"layers (its teacher's)")
+                                f"noise-model or encoder layers: {f.name} {getattr(tea.mc, f.name)} -> {getattr(mc, f.name)}")
+        for field, flag, what in (("noise_layers", "--noise-layers", "noise-model"),
+                                  ("enc_layers", "--encoder-layers", "encoder")):
+            if not 1 <= getattr(mc, field) <= getattr(tea.mc, field):
+                raise DareError(f"{flag} {getattr(mc, field)}: a student has 1 to {getattr(tea.mc, field)} {what} "
+                                f"layers (its teacher's)")
+        if mc.enc_layers < tea.mc.enc_layers and tc.encoder_frozen:
+            raise DareError(f"--encoder-layers {mc.enc_layers}: a student with fewer encoder layers than its teacher "
+                            f"trains its encoder; distill_features must be positive")
     else:
         mc, tc = configs(config, overrides, steps)
         if tc.teacher_steps:
@@ -446,7 +454,8 @@ def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str 
         states = init_from(states, init, mc, cfg)
     if plan.teacher is not None:  # the student starts as its teacher (or some of its noise-model layers)
         tmc = plan.teacher.mc
-        start = thin_params(plan.teacher.params, tmc, dataclasses.replace(tmc, noise_layers=mc.noise_layers))
+        start = thin_params(plan.teacher.params, tmc,
+                            dataclasses.replace(tmc, noise_layers=mc.noise_layers, enc_layers=mc.enc_layers))
         states = with_params(states, start, f"teacher {plan.teacher.path}")
         plan.teacher.params = place_state(plan.teacher.params)
     states = place_state(states)  # the same state on every device of every process

@@ -15,7 +15,10 @@ teacher's weights (an argument of the step, shared by all runs) encode the obser
 its ``teacher_steps``-step DDIM sample from an initial noise is the target, and the model
 (the student) samples from the same noise in its own ``ddim_steps``; the loss is the mean
 squared difference. The encoder is frozen (its updates are zero), so the student is the
-teacher's encoder with a few-step noise model.
+teacher's encoder with a few-step noise model; or, with ``TrainConfig.distill_features`` > 0
+(a student with fewer encoder layers), the student encodes the observations itself, its
+encoder trains, and the loss adds that weight times the relative squared error of its belief
+features against the teacher's.
 """
 
 from __future__ import annotations
@@ -53,11 +56,11 @@ def make_tx(tc: TrainConfig) -> optax.GradientTransformation:
     """AdamW (the paper: betas 0.9/0.95, weight decay 1e-3) on a unit-peak schedule; the peak
     learning rate multiplies the resulting update (AdamW's decoupled decay scales with the
     learning rate the same way), so it can differ per run inside one vmapped step. When
-    distilling, the encoder's updates are zero (no decay either)."""
+    distilling with a frozen encoder, its updates are zero (no decay either)."""
     parts = [optax.clip_by_global_norm(tc.grad_clip)] if tc.grad_clip > 0 else []
     parts.append(optax.adamw(lr_shape(tc), b1=tc.b1, b2=tc.b2, weight_decay=tc.weight_decay))
     tx = optax.chain(*parts)
-    if tc.teacher_steps > 0:
+    if tc.encoder_frozen:
         return optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, frozen_encoder_labels)
     return tx
 
@@ -135,10 +138,19 @@ def distill_loss(mc: ModelConfig, tmc: ModelConfig, tc: TrainConfig, params, tea
     """Loss of each sample of one pack [b] (``sample_keys [b]``): the squared difference of
     the student's ``mc.ddim_steps``-step sample and the teacher's (``tmc``, ``teacher``)
     ``tc.teacher_steps``-step one, both from the sample's initial noise: a standard normal
-    draw scaled by a temperature uniform in [``tc.distill_temperature``, 1]."""
+    draw scaled by a temperature uniform in [``tc.distill_temperature``, 1]. The student's
+    sample is conditioned on the teacher's belief features when its encoder is frozen, else
+    on its own, and the loss then adds ``tc.distill_features`` times their relative squared
+    error (the mean squared difference over the mean square of the teacher's)."""
     b = sample_keys.shape[0]
-    feats = DarePolicy(tmc).apply({"params": teacher}, pack, method=DarePolicy.encode)
-    cond = jax.lax.stop_gradient(feats.reshape(b, tmc.obs_horizon, -1))
+    feats = jax.lax.stop_gradient(DarePolicy(tmc).apply({"params": teacher}, pack, method=DarePolicy.encode))
+    cond = feats.reshape(b, tmc.obs_horizon, -1)
+    own = cond
+    if not tc.encoder_frozen:  # the student's own (trained) encoder conditions its sample
+        mine = DarePolicy(mc).apply({"params": params}, pack, method=DarePolicy.encode)
+        own = mine.reshape(cond.shape)
+        scale = jnp.mean(cond ** 2, axis=(1, 2)) + 1e-6
+        feature_err = jnp.mean((own - cond) ** 2, axis=(1, 2)) / scale
 
     def noise(key):
         k_z, k_s = jax.random.split(key)
@@ -147,8 +159,9 @@ def distill_loss(mc: ModelConfig, tmc: ModelConfig, tc: TrainConfig, params, tea
 
     z = jax.vmap(noise)(sample_keys)
     target = jax.lax.stop_gradient(sample_with(tmc, teacher, cond, z, tc.teacher_steps))
-    pred = sample_with(mc, params, cond, z, mc.ddim_steps, clip=False)
-    return jnp.mean((pred - target) ** 2, axis=(1, 2))
+    pred = sample_with(mc, params, own, z, mc.ddim_steps, clip=False)
+    loss = jnp.mean((pred - target) ** 2, axis=(1, 2))
+    return loss if tc.encoder_frozen else loss + tc.distill_features * feature_err
 
 
 def batch_distill_loss(mc: ModelConfig, tmc: ModelConfig, tc: TrainConfig, params, teacher, packs: FlatGraph, key):
@@ -173,7 +186,7 @@ def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs
     params = optax.apply_updates(state.params, updates)
     decay = ema_decay(state.step, tc.ema_power, tc.ema_max)
     ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, state.ema, params)
-    if tmc is not None:  # the frozen encoder's average is itself (exactly, not up to rounding)
+    if tmc is not None and tc.encoder_frozen:  # the frozen encoder's average is itself (exactly, not up to rounding)
         ema = {**ema, "encoder": params["encoder"]}
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
                "lr": state.lr * lr_shape(tc)(state.step)}
