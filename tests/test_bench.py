@@ -66,6 +66,7 @@ def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
     # fresh weights: a student with a quarter of the preset's noise-model layers (as the shipped
     # one), against the full preset at 10 steps
     assert res["noise_layers"] == 1 and res["teacher"]["noise_layers"] == 4
+    assert res["encoder_layers"] == res["teacher"]["encoder_layers"] == 4
 
     full = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2, noise_layers=4)
     assert full["size"] == "cpu" and full["noise_layers"] == 4 and full["ddim_steps"] == 1

@@ -628,3 +628,17 @@ def test_onboard_replay_bad_bags(weights, tmp_path, capsys):
         line = capsys.readouterr().err.strip()
         assert err in line and len(line.splitlines()) == 1, line
         assert not Path(argv[1]).exists()
+
+
+def test_a_student_with_fewer_layers_is_timed_against_its_preset_budget():
+    """``bench onboard`` reads a distilled student (fewer noise-model and/or encoder layers)
+    as its teacher's preset, so the preset's ms budget applies; more layers are another size."""
+    import dataclasses
+
+    from dare_jax.core.model_config import preset
+    from dare_jax.evaluation.onboard_bench import _preset_of
+
+    mc = preset("cpu")[0]
+    assert _preset_of(mc) == "cpu"
+    assert _preset_of(dataclasses.replace(mc, enc_layers=2, noise_layers=1, ddim_steps=1)) == "cpu"
+    assert _preset_of(dataclasses.replace(mc, enc_layers=5)) is None

@@ -87,13 +87,14 @@ TARGET_MS = {"paper": 20.0, "cpu": 4.0}
 
 def _preset_of(mc) -> str | None:
     """The preset whose size ``mc`` is: its architecture, or a distilled student of it (fewer
-    noise-model layers)."""
+    noise-model and/or encoder layers)."""
     from dare_jax.core.model_config import PRESETS
 
-    skip = ("ddim_steps", "prediction", "dropout", "noise_layers")
+    skip = ("ddim_steps", "prediction", "dropout", "noise_layers", "enc_layers")
     arch = lambda m: {k: v for k, v in m.to_dict().items() if k not in skip}  # noqa: E731
     return next((name for name, (pm, _) in PRESETS.items()
-                 if arch(pm) == arch(mc) and mc.noise_layers <= pm.noise_layers), None)
+                 if arch(pm) == arch(mc) and mc.noise_layers <= pm.noise_layers and mc.enc_layers <= pm.enc_layers),
+                None)
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -188,13 +189,15 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     return {
         "bench": "onboard", "config": config if not weights else "from weights", "size": size,
         "weights": str(weights or "fresh"), "params": n_params,
-        "ddim_steps": planner.policy.ddim_steps, "noise_layers": planner.mc.noise_layers, "votes": planner.votes, "map": names[0], "grid": list(free[0].shape),
+        "ddim_steps": planner.policy.ddim_steps, "noise_layers": planner.mc.noise_layers,
+        "encoder_layers": planner.mc.enc_layers, "votes": planner.votes, "map": names[0], "grid": list(free[0].shape),
         "hops_before_timing": hops - len(rows), "calls": len(rows),
         "nodes": int(statistics.median(r["nodes"] for r in rows)),
         "frontiers": int(statistics.median(r["frontiers"] for r in rows)),
         **mine,
         "teacher": {"weights": str(teacher or weights or "fresh"), "ddim_steps": slow.policy.ddim_steps,
-                    "noise_layers": slow.mc.noise_layers, "votes": slow.votes, **theirs},
+                    "noise_layers": slow.mc.noise_layers, "encoder_layers": slow.mc.enc_layers, "votes": slow.votes,
+                    **theirs},
         "speedup_vs_teacher": round(theirs["ms_per_call"]["total"] / total, 2) if total > 0 else None,
         "target_ms": target, "within_target": None if target is None else bool(total <= target),
         "load_average": [round(v, 2) for v in os.getloadavg()] if hasattr(os, "getloadavg") else None,

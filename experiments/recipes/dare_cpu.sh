@@ -54,9 +54,9 @@ step() {
 }
 
 CONFIG=cpu EPISODES=2400 BC_STEPS=16000 DAGGER_EPISODES=640 FT_STEPS=4000 DISTILL_STEPS=4000
-BC_CHECKS=4000 FT_CHECKS=2000 WORKERS=2
+BC_CHECKS=4000 FT_CHECKS=2000 WORKERS=2 STUDENT_ENC=2
 if [[ -n ${DARE_RECIPE_SMOKE:-} ]]; then
-    CONFIG=test EPISODES=8 BC_STEPS=20 DAGGER_EPISODES=4 FT_STEPS=10 DISTILL_STEPS=10 BC_CHECKS=0 FT_CHECKS=0
+    CONFIG=test EPISODES=8 BC_STEPS=20 DAGGER_EPISODES=4 FT_STEPS=10 DISTILL_STEPS=10 BC_CHECKS=0 FT_CHECKS=0 STUDENT_ENC=1
 fi
 
 # the sampler the shipped files plan with: the majority hop of 5 samples, initial noise x 0.5,
@@ -80,8 +80,9 @@ step dagger train --data "$R/corpora/expert" "$R/corpora/dagger" --out "$R/runs/
     --set $TRAIN_SET warmup_steps=50
 # 4. the teacher file, with the sampler defaults
 step teacher-export export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --which latest $SAMPLER
-# 5. the one-step student: the teacher's encoder (frozen) and one of its four noise-model layers
-step distill distill "$R/weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 \
+# 5. the one-step student: two of the teacher's four encoder layers (trained to its features)
+#    and one of its four noise-model layers
+step distill distill "$R/weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 --encoder-layers $STUDENT_ENC \
     --data "$R/corpora/expert" --out "$R/runs/student" --config $CONFIG --seed 0 --steps $DISTILL_STEPS --resume
 step student-export export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER
 
