@@ -90,6 +90,10 @@ def student_layers(have: int, want: int, what: str = "noise-model") -> list[int]
     return [round(i * (have - 1) / (want - 1)) for i in range(want)]
 
 
+# TrainConfig.distill_features of a student with fewer encoder layers than its teacher, unless set
+THIN_ENCODER_FEATURES = 1.0
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig(JsonConfig):
     _kind = "train config"

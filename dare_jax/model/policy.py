@@ -130,15 +130,14 @@ def thin_params(params: dict, have: ModelConfig, want: ModelConfig) -> dict:
     noise-model and/or encoder layers: the student's layer i of each is the teacher's layer
     ``student_layers(...)[i]``; everything else (embeddings, the encoder's robot
     cross-attention, the condition MLP, the head) is the teacher's."""
-    thinned = {"noise_layers": "noise", "enc_layers": "encoder"}
+    thinned = {"noise_layers": ("noise", "noise-model"), "enc_layers": ("encoder", "encoder")}
     diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
     if diff - set(thinned):
         raise DareError("a thinned model differs from its teacher only in noise_layers and enc_layers, not in "
                         + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff - set(thinned))))
     out = dict(params)
-    for field, part in thinned.items():
-        keep = student_layers(getattr(have, field), getattr(want, field),
-                              "noise-model" if part == "noise" else "encoder")
+    for field, (part, what) in thinned.items():
+        keep = student_layers(getattr(have, field), getattr(want, field), what)
         sub = {k: v for k, v in params[part].items() if not k.startswith("layer")}
         sub.update({f"layer{i}": params[part][f"layer{j}"] for i, j in enumerate(keep)})
         out[part] = sub

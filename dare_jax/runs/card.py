@@ -8,7 +8,7 @@ import platform
 from pathlib import Path
 
 from dare_jax.core.errors import DareError
-from dare_jax.core.model_config import student_layers
+from dare_jax.core.model_config import THIN_ENCODER_FEATURES, student_layers
 from dare_jax.data.info import corpus_info
 from dare_jax.data.manifest import DEMOS_LEGACY_BATCH
 
@@ -47,7 +47,7 @@ def _changed(cfg: dict) -> str:
     if cfg.get("teacher"):
         want = {k: v for k, v in tc.to_dict().items() if k not in ("teacher_steps",)}
         if cfg["model"]["enc_layers"] < cfg["teacher"]["model"]["enc_layers"]:
-            want["distill_features"] = 1.0  # the default of a student with a thinner encoder
+            want["distill_features"] = THIN_ENCODER_FEATURES  # the default of a student with a thinner encoder
         have = dict(cfg["train"])
     else:
         want = {**mc.to_dict(), **tc.to_dict()}

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
-from dare_jax.core.model_config import ModelConfig, TrainConfig, preset
+from dare_jax.core.model_config import THIN_ENCODER_FEATURES, ModelConfig, TrainConfig, preset
 from dare_jax.data.manifest import as_paths, load_many
 from dare_jax.data.reader import CorpusReader, is_val_episode
 from dare_jax.model.graph_batch import FlatGraph
@@ -395,7 +395,7 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
         tea = load_teacher(teacher, cfg)
         thinner = int((overrides or {}).get("enc_layers", tea.mc.enc_layers)) < tea.mc.enc_layers
         mc, tc = configs(config, {"prediction": "sample", "teacher_steps": tea.mc.ddim_steps,
-                                  **({"distill_features": 1.0} if thinner else {}), **(overrides or {})},
+                                  **({"distill_features": THIN_ENCODER_FEATURES} if thinner else {}), **(overrides or {})},
                          steps, model=tea.mc)
         if not 0 < tc.teacher_steps <= tea.mc.diffusion_steps:
             raise DareError(f"teacher_steps must lie in 1..{tea.mc.diffusion_steps} (the teacher's diffusion "
