@@ -275,12 +275,9 @@ def test_graph_matches_jax_other_resolutions(cell, node):
     compare(states, free[1], start[1], cfg)
 
 
-def test_line_of_sight_classes_match_a_walk_of_each_segment():
-    """``_clear`` (length classes, 8-cell words, int32 cells) against testing every cell of
-    each segment in Python; the class widths against every split of the lengths; the
-    mirrored slots' segments against their opposite's."""
-    from itertools import combinations
-
+def test_line_of_sight_table_matches_a_walk_of_each_segment():
+    """``_clear`` (8-cell words, int32 cells) against testing every cell of each segment in
+    Python; the mirrored slots' segments against their opposite's."""
     from dare_jax.core.lines import line_cells
     from dare_jax.onboard import graph as G
 
@@ -297,37 +294,25 @@ def test_line_of_sight_classes_match_a_walk_of_each_segment():
         assert set(slots["tested"]) | set(slots["mirrored"]) == set(range(kk))
         for o, (dj, di) in enumerate(off.tolist()):  # each edge row: its line's cells, then padding
             want = [y * 101 + x for x, y in line_cells(0, 0, dj * k, di * k)[1:-1]]
-            row = edge_segs.flat(101)[edge_segs.cls[o]][edge_segs.local[o]]
+            row = edge_segs.flat(101)[o]
             assert row[:len(want)].tolist() == want and not row[len(want):].any()
         table = util["segs"]
         h, w = 90, 97
         free = rng.random((h, w)) < 0.85
-        seg = rng.integers(0, table.cls.shape[0], 400)
+        seg = rng.integers(0, len(table), 400)
         base = rng.integers(0, h * w, 400)
         got = G._clear(free.reshape(-1), base, seg, table, w)
         # the same segment walked cell by cell (offsets dy * w + dx from the base, clipped to the grid)
         walk = []
         for b, sg in zip(base.tolist(), seg.tolist()):
-            c = table.cls[sg]
-            offs = table.flat(w)[c][table.local[sg]]
+            offs = table.flat(w)[sg]
             walk.append(all(free.reshape(-1)[min(max(b + int(o), 0), h * w - 1)] for o in offs))
         np.testing.assert_array_equal(got, np.array(walk))
         # every segment's own cells are a prefix of its row, the rest the base cell (offset 0)
-        for sg in rng.integers(0, table.cls.shape[0], 50).tolist():
-            row = table.flat(w)[table.cls[sg]][table.local[sg]]
+        for sg in rng.integers(0, len(table), 50).tolist():
+            row = table.flat(w)[sg]
             n = int(np.count_nonzero(row))
-            assert not row[n:].any() and table.widths[table.cls[sg]] % 8 == 0
-    # the widths: the fewest padded cells over every way of cutting the sorted lengths
-    for trial in range(30):
-        lengths = rng.integers(0, 7, rng.integers(1, 12)) * 8
-        classes = int(rng.integers(1, 4))
-        vals = sorted(set(lengths.tolist()))
-        best = min(sum(min(c for c in cut if c >= v) for v in lengths.tolist())
-                   for r in range(1, min(classes, len(vals)) + 1)
-                   for cut in (list(c) + [vals[-1]] for c in combinations(vals[:-1], r - 1)))
-        widths = G._class_widths(lengths, classes)
-        assert len(widths) <= classes and widths[-1] == vals[-1]
-        assert sum(min(c for c in widths if c >= v) for v in lengths.tolist()) == best
+            assert not row[n:].any() and table.width % 8 == 0
     b = rng.random((37, 24)) < 0.9
     np.testing.assert_array_equal(G._rows_all(b), b.all(1))
     assert G._rows_all(np.zeros((5, 0), bool)).all()

@@ -66,60 +66,30 @@ class GraphSettings:
 
 
 class _Segments:
-    """Cell offsets of many segments, split into length classes: row s (segment s's (dx, dy)
-    offsets) belongs to the class of its length, whose table holds that class's rows (row
-    ``local[s]``) padded with (0, 0), the segment's base cell (free wherever it is tested), to
-    the class's width. A line of sight gathers only its class's width; widths are whole
-    multiples of 8 cells."""
+    """Cell offsets of many segments in one table: row s holds segment s's (dx, dy) offsets,
+    padded with (0, 0), the segment's base cell (free wherever it is tested), to the longest
+    segment's length in whole 8-cell words, so a row's test is an AND of 64-bit words. (Tables
+    split by length class gather fewer cells, but their extra NumPy calls cost more than the
+    cells they save at these sizes.)"""
 
-    def __init__(self, segs: list[list[tuple[int, int]]], classes: int = 1):
-        # widths in whole 8-cell words: a row's test is then an AND of 64-bit words
-        lengths = -(-np.array([len(seg) for seg in segs], np.int64) // 8) * 8
-        self.widths = _class_widths(lengths, classes)  # ascending
-        self.cls = np.searchsorted(self.widths, lengths).astype(np.int8)  # class of each row
-        self.local = np.zeros(len(segs), np.int64)  # row of each segment in its class's table
-        self._dx, self._dy = [], []
-        for c, width in enumerate(self.widths):
-            members = np.flatnonzero(self.cls == c)
-            self.local[members] = np.arange(members.shape[0])
-            dx = np.zeros((members.shape[0], width), np.int64)
-            dy = np.zeros((members.shape[0], width), np.int64)
-            for row, i in enumerate(members.tolist()):
-                if segs[i]:
-                    dx[row, :len(segs[i])], dy[row, :len(segs[i])] = np.array(segs[i], np.int64).T
-            self._dx.append(dx)
-            self._dy.append(dy)
-        self._flat: dict[tuple[int, type], list[np.ndarray]] = {}
+    def __init__(self, segs: list[list[tuple[int, int]]]):
+        self.width = -(-max((len(seg) for seg in segs), default=0) // 8) * 8
+        self._dx = np.zeros((len(segs), self.width), np.int64)
+        self._dy = np.zeros((len(segs), self.width), np.int64)
+        for i, seg in enumerate(segs):
+            if seg:
+                self._dx[i, :len(seg)], self._dy[i, :len(seg)] = np.array(seg, np.int64).T
+        self._flat: dict[tuple[int, type], np.ndarray] = {}
 
-    def flat(self, w: int, dtype=np.int64) -> list[np.ndarray]:
-        """Per class, flat cell offsets [rows_c, width_c] in a grid ``w`` cells wide (cached for the last width)."""
+    def __len__(self) -> int:
+        return self._dx.shape[0]
+
+    def flat(self, w: int, dtype=np.int64) -> np.ndarray:
+        """Flat cell offsets [segments, width] in a grid ``w`` cells wide (cached for the last width)."""
         key = (w, dtype)
         if key not in self._flat:
-            self._flat = {key: [(ty * w + tx).astype(dtype) for tx, ty in zip(self._dx, self._dy)]}
+            self._flat = {key: (self._dy * w + self._dx).astype(dtype)}
         return self._flat[key]
-
-
-def _class_widths(lengths: np.ndarray, classes: int) -> list[int]:
-    """Widths (ascending) of at most ``classes`` length classes covering ``lengths`` with the
-    fewest padded cells: each row costs its class's width (a dynamic programme over the
-    distinct lengths)."""
-    vals, cnt = np.unique(lengths, return_counts=True)
-    if vals.shape[0] == 0:
-        return [0]
-    m, classes = vals.shape[0], max(1, min(classes, vals.shape[0]))
-    rows = np.concatenate([[0], np.cumsum(cnt)])  # rows[i]: rows shorter than vals[i]
-    # cost[i], widths[i]: lengths vals[0..i] in classes so far, the last of width vals[i]
-    cost = [int(vals[i]) * int(rows[i + 1]) for i in range(m)]
-    widths = [[int(vals[i])] for i in range(m)]
-    for _ in range(1, classes):
-        nxt_cost, nxt_widths = list(cost), list(widths)
-        for i in range(m):
-            for j in range(i):
-                c = cost[j] + int(vals[i]) * int(rows[i + 1] - rows[j + 1])
-                if c < nxt_cost[i]:
-                    nxt_cost[i], nxt_widths[i] = c, widths[j] + [int(vals[i])]
-        cost, widths = nxt_cost, nxt_widths
-    return widths[m - 1]
 
 
 @functools.lru_cache(maxsize=8)
@@ -130,7 +100,7 @@ def static_tables(s: GraphSettings):
     off = action_offsets(np.arange(s.n_neighbours), r).astype(np.int64)  # (dj, di), the action codec's order
     # the segments leave out their first cell, the node itself (free), and their last, the end
     segs = [line_cells(0, 0, int(dj) * k, int(di) * k)[1:-1] for dj, di in off]
-    edge_segs = _Segments(segs, classes=5)
+    edge_segs = _Segments(segs)
     # a slot whose segment is the opposite slot's seen from the neighbour (the same cells: a
     # symmetric line) reads that one's result; the other slots and the self slot are tested
     kk = off.shape[0]
@@ -156,7 +126,7 @@ def static_tables(s: GraphSettings):
                         pair_di.append(di)
                         segs.append([(cx - dx, cy - dy) for cx, cy in line_cells(0, 0, dx, dy)[1:-1]])
             count.append(len(pair_dj) - first[-1])
-    util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs, 4),
+    util = {"dj": np.array(pair_dj, np.int64), "di": np.array(pair_di, np.int64), "segs": _Segments(segs),
             "first": np.array(first, np.int64), "count": np.array(count, np.int64), "reach": reach}
     rank = _inner_rank(s.voxel_cells)
     return off, (edge_segs, edge_slots), length_m, util, rank
@@ -181,24 +151,12 @@ def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _clear(free_flat: np.ndarray, base: np.ndarray, seg: np.ndarray, table: _Segments, w: int) -> np.ndarray:
     """bool[m]: every cell of segment ``seg[i]`` (offsets from the free flat cell ``base[i]``)
-    is free: per length class, one gather of the class's table rows (the padding tests the
-    base cell). Cell indices are int32 where the grid allows (half the bytes to move)."""
+    is free: one gather of the table's rows (the padding tests the base cell). Cell indices
+    are int32 where the grid allows (half the bytes to move)."""
     dtype = np.int32 if free_flat.shape[0] < 2 ** 31 else np.int64
-    flats = table.flat(w, dtype)
-    base = base.astype(dtype)
-    cls = table.cls[seg]
-    order = np.argsort(cls, kind="stable")  # int8: a radix sort
-    ends = np.cumsum(np.bincount(cls, minlength=len(flats)))
-    local, base = table.local[seg[order]], base[order]
-    out = np.empty(seg.shape[0], bool)
-    start = 0
-    for flat, end in zip(flats, ends.tolist()):
-        if end > start:
-            cells = flat[local[start:end]]
-            cells += base[start:end, None]
-            out[order[start:end]] = _rows_all(np.take(free_flat, cells, mode="clip"))
-        start = end
-    return out
+    cells = table.flat(w, dtype)[seg]
+    cells += base.astype(dtype)[:, None]
+    return _rows_all(np.take(free_flat, cells, mode="clip"))
 
 
 _ALL_BYTES = np.uint64(0x0101010101010101)  # eight True bytes
@@ -223,9 +181,11 @@ def free_runs(free: np.ndarray):
     h, w = free.shape
     pad = np.zeros((h, w + 2), bool)
     pad[:, 1:-1] = free
-    # run starts and ends as flat indices into the [h, w + 1] steps between padded columns
-    rows, c0 = np.divmod(np.flatnonzero(pad[:, 1:] > pad[:, :-1]), w + 1)
-    return rows, c0, np.flatnonzero(pad[:, :-1] > pad[:, 1:]) % (w + 1) - 1
+    # the [h, w + 1] steps between padded columns change at a run's start and after its end:
+    # their flat indices alternate start, end (row-major, a row's runs close inside the row)
+    steps = np.flatnonzero(np.not_equal(pad[:, 1:], pad[:, :-1]))
+    rows, c0 = np.divmod(steps[0::2], w + 1)
+    return rows, c0, steps[1::2] % (w + 1) - 1
 
 
 def run_labels(rows: np.ndarray, c0: np.ndarray, c1: np.ndarray, w: int) -> np.ndarray:
@@ -244,14 +204,14 @@ def run_labels(rows: np.ndarray, c0: np.ndarray, c1: np.ndarray, w: int) -> np.n
     eb = lo[ea] + within
     while ea.shape[0]:
         la, lb = lab[ea], lab[eb]
-        diff = la != lb
-        if not diff.any():
+        diff = np.flatnonzero(la != lb)
+        if diff.shape[0] == 0:
             break
         ea, eb, la, lb = ea[diff], eb[diff], la[diff], lb[diff]
         np.minimum.at(lab, np.maximum(la, lb), np.minimum(la, lb))
-        while True:
+        while True:  # pointer jumping until every run points at its root
             nxt = lab[lab]
-            if np.array_equal(nxt, lab):
+            if not np.not_equal(nxt, lab).any():
                 break
             lab = nxt
     return lab
@@ -325,8 +285,12 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     robot_run = np.searchsorted(start_key, ry * b + rx, "right") - 1
     conn = lab[run] == lab[robot_run]
     il, jl = il_f[conn], jl_f[conn]
-    cells = np.stack([ox + k * jl, oy + k * il], -1)
     n = il.shape[0]
+    cells = np.empty((n, 2), np.int64)
+    np.multiply(jl, k, out=cells[:, 0])
+    cells[:, 0] += ox
+    np.multiply(il, k, out=cells[:, 1])
+    cells[:, 1] += oy
     if n == 0:
         raise OnboardError(f"no lattice node lies in the free space connected to the robot's cell ({rx}, {ry}) "
                            f"(node spacing {k} cells)")
@@ -339,7 +303,7 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     wide = lw + 2 * pad
     padded = np.full((lh + 2 * pad, wide), -1, np.int64)
     padded[pad:pad + lh, pad:pad + lw] = row_of
-    nbr = padded[il[:, None] + pad + off[None, :, 1], jl[:, None] + pad + off[None, :, 0]]
+    nbr = np.take(padded, ((il + pad) * wide + jl + pad)[:, None] + (off[:, 1] * wide + off[:, 0])[None, :])
     has = nbr >= 0
     nbr = np.where(has, nbr, n)
     node_flat = cells[:, 1] * w + cells[:, 0]
@@ -348,8 +312,11 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     pk = tested[pj]
     los = np.zeros((n + 1, kk), bool)
     los[pa, pk] = _clear(free_flat, node_flat[pa], pk, edge_segs, w)
-    los[:n, mirrored] = los[nbr[:, mirrored], (kk - 1) - mirrored]  # the neighbour's test of the same cells
-    edge = has & (los[:n] | los[nbr, (kk - 1) - np.arange(kk)[None, :]])
+    # the neighbour's test of the same cells; then either direction's (flat [n + 1, K] reads)
+    los[:n, mirrored] = np.take(los, nbr[:, mirrored] * kk + ((kk - 1) - mirrored))
+    edge = np.take(los, nbr * kk + np.arange(kk - 1, -1, -1))
+    edge |= los[:n]
+    edge &= has
 
     # frontiers, down-sampled per voxel aligned to the anchor
     unknown = np.zeros((h + 2, w + 2), np.uint8)
@@ -367,9 +334,15 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     vx, ix = np.divmod(fx - ax, v)
     vy, iy = np.divmod(fy - ay, v)
     if fx.shape[0]:
-        vkey = (vy - vy.min()) * (vx.max() - vx.min() + 1) + (vx - vx.min())
+        # voxels row-major from the grid's first voxel row and column (bounds from the anchor)
+        vx0, vy0 = (-ax) // v, (-ay) // v
+        vkey = (vy - vy0) * ((w - 1 - ax) // v - vx0 + 1) + (vx - vx0)
         order = np.lexsort((rank[iy * v + ix], vkey))
-        firsts = order[np.r_[True, vkey[order][1:] != vkey[order][:-1]]]
+        sk = vkey[order]
+        first = np.empty(sk.shape[0], bool)
+        first[0] = True
+        np.not_equal(sk[1:], sk[:-1], out=first[1:])
+        firsts = order[first]
     else:
         firsts = np.zeros(0, np.int64)
     n_frontiers = firsts.shape[0]
@@ -387,11 +360,13 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
         pair = util_t["first"][sub][pt] + within
         # the pair's node in the padded row_of (its point's lattice cell is -1 .. lw - 1, lh - 1)
         node = padded.reshape(-1)[((ci + pad) * wide + cj + pad)[pt] + (util_t["di"] * wide + util_t["dj"])[pair]]
-        ok = node >= 0
+        ok = np.flatnonzero(node >= 0)
         pt, pair, node = pt[ok], pair[ok], node[ok]
         seen = _clear(free_flat, (py * w + px)[pt], pair, util_t["segs"], w)
         counts = np.bincount(node[seen], minlength=n).astype(np.int64)
-    ij = np.stack([il + i0, jl + j0], -1)
+    ij = np.empty((n, 2), np.int64)
+    np.add(il, i0, out=ij[:, 0])
+    np.add(jl, j0, out=ij[:, 1])
     robot = int(np.argmin((cells[:, 0] - rx) ** 2 + (cells[:, 1] - ry) ** 2))
     vis = np.zeros(n, bool)
     vis[robot] = visit_robot
@@ -429,13 +404,15 @@ def shortest_paths(edge: np.ndarray, nbr: np.ndarray, length_m: np.ndarray, sour
     dist = np.full(n + 1, INF, np.float32)
     dist[source] = 0.0
     tol = np.float32(1e-4)
+    head, lim, improved = dist[:n], np.empty(n, np.float32), np.empty(n, bool)  # (buffers: a sweep is a few small calls)
     while True:
         cand = dist[nbr_t]
         cand += step
         new = np.minimum.reduce(cand, axis=0)
-        improved = (new < dist[:n] - tol).any()
-        dist[:n] = new
-        if not improved:
+        np.subtract(head, tol, out=lim)
+        np.less(new, lim, out=improved)
+        head[...] = new
+        if not improved.any():
             break
     cand = dist[nbr_t]
     cand += step

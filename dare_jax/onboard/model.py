@@ -67,7 +67,8 @@ def erf(x) -> np.ndarray:
 # exact in float32, so the knot and the fraction are exact (Phi error < 1e-7)
 _PHI_UNIT, _PHI_LO = 1024, 9
 _phi = _Interp(lambda v: 0.5 * math.erfc(-v / math.sqrt(2.0)), -_PHI_LO, _PHI_LO, _PHI_UNIT)
-_PHI_Y, _PHI_D = _phi.y.astype(F32), _phi.d.astype(F32)
+# each knot's (value, step) side by side: one gather reads both
+_PHI_TABLE = np.ascontiguousarray(np.stack([_phi.y, _phi.d], -1).astype(F32))
 del _phi
 
 
@@ -79,9 +80,9 @@ def gelu(x: np.ndarray) -> np.ndarray:
     i = fl.astype(np.intp)
     i += _PHI_LO * _PHI_UNIT
     # beyond +-9 the index clips to the table's ends, where Phi is 0 / 1 and its step 0
-    out = np.take(_PHI_D, i, mode="clip")
-    out *= u
-    out += np.take(_PHI_Y, i, mode="clip")
+    knot = np.take(_PHI_TABLE, i, axis=0, mode="clip")
+    out = knot[..., 1] * u
+    out += knot[..., 0]
     out *= x
     return out
 
@@ -383,7 +384,7 @@ class NoiseModel:
         dh = d // nh
         x = np.asarray(x, F32)
         lead, tp = x.shape[:-2], x.shape[-2]
-        nv = int(np.prod(lead, dtype=np.int64))
+        nv = math.prod(lead)
         rows = nv * tp
         h = dense(x.reshape(rows, -1), p["input_emb"])  # [V * T, d], sample-major
         h = (h.reshape(nv, tp, d) + p["pos_emb"][0, :tp]).reshape(rows, d)
@@ -417,14 +418,16 @@ class NoiseModel:
 # ---- sampler ---------------------------------------------------------------------------------
 
 def ddim_sample(eps_fn, alphas_cumprod: np.ndarray, steps: int, shape=None, noise: np.ndarray | None = None,
-                rng: np.random.Generator | None = None, clip: bool = True) -> np.ndarray:
+                rng: np.random.Generator | None = None, clip: bool = True, timesteps: np.ndarray | None = None,
+                ) -> np.ndarray:
     """DDIM, eta 0 (as ``dare_jax.model.diffusion.ddim_sample``); ``eps_fn(x, t)``.
 
     The start is ``noise`` when given, else a standard normal draw of ``shape`` from ``rng``.
+    ``timesteps``: ``ddim_timesteps(len(alphas_cumprod), steps)`` when the caller holds them.
     """
     ac = np.asarray(alphas_cumprod, F32)
     k = ac.shape[0]
-    ts = ddim_timesteps(k, steps)
+    ts = ddim_timesteps(k, steps) if timesteps is None else timesteps
     ratio = k // steps
     if noise is not None:
         x = np.array(noise, F32)
@@ -473,5 +476,5 @@ class Policy:
                 out = ((x - np.sqrt(ac[t]) * np.clip(out, -1.0, 1.0)) / np.sqrt(F32(1) - ac[t])).astype(F32)
             return out
 
-        return ddim_sample(eps, ac, self.ddim_steps, shape, noise, rng)
+        return ddim_sample(eps, ac, self.ddim_steps, shape, noise, rng, timesteps=self.timesteps)
 
