@@ -348,7 +348,8 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
     n_frontiers = firsts.shape[0]
     if s.max_frontiers is not None:
         firsts = firsts[: s.max_frontiers]
-    px, py = fx[firsts], fy[firsts]
+    frontiers = np.empty((firsts.shape[0], 2), np.int64)
+    px, py = np.take(fx, firsts, out=frontiers[:, 0]), np.take(fy, firsts, out=frontiers[:, 1])
 
     # utility: frontier points each node sees
     counts = np.zeros(n, np.int64)
@@ -389,7 +390,7 @@ def build_graph(belief: np.ndarray, anchor_cell, robot_cell, visited, s: GraphSe
 
     feats = node_features(cells - cells[robot], utility, guide, robot, s.cell_size)
     return Graph(ij=ij, cells=cells, nbr=nbr, edge=edge, counts=counts, utility=utility, dist=dist, pred=pred,
-                 guidepost=guide, robot=robot, target=target, frontiers=np.stack([px, py], -1),
+                 guidepost=guide, robot=robot, target=target, frontiers=frontiers,
                  n_frontiers=n_frontiers, features=feats, offsets=off)
 
 

@@ -220,20 +220,24 @@ class Encoder:
         largest degree D and laid out slot-major [D, n] (entry (p, r): row r's p-th edge), so
         the softmax reduces over a leading axis (NumPy reduces a short last axis ~10x slower);
         padding points at the row's self entry and is masked."""
-        rows, slots = np.nonzero(edge)  # row-major: grouped by row
-        cols = nbr[rows, slots]
-        keep = cols < n
-        rows, cols = rows[keep], cols[keep]
-        deg = np.bincount(rows, minlength=n)
+        valid = np.logical_and(edge, nbr < n)
+        rank = np.cumsum(valid, axis=1)  # [n, K]: a row's edges counted in slot order
+        deg = rank[:, -1]
         if n == 0 or deg.min() == 0:
             raise ValueError("encoder: every node needs at least its self edge")
-        pos = np.arange(rows.shape[0]) - np.repeat(np.cumsum(deg) - deg, deg)
+        idx = np.flatnonzero(valid)  # row-major: grouped by row
+        rows = idx // valid.shape[1]
+        cols = nbr.reshape(-1)[idx]
+        pos = rank.reshape(-1)[idx] - 1
         dmax = int(deg.max())
-        pad = np.repeat((np.arange(n) * (n + 1))[None, :], dmax, 0)  # self entry r * n + r
-        pad[pos, rows] = rows * n + cols
+        at = pos * n + rows
+        flat = rows * n + cols
+        pad = np.empty((dmax, n), np.int64)
+        pad[...] = np.arange(0, n * (n + 1), n + 1)  # self entry r * n + r
+        pad.reshape(-1)[at] = flat
         bias = np.full((dmax, n), NEG, F32)
-        bias[pos, rows] = 0.0
-        return {"pad": pad, "bias": bias, "flat": rows * n + cols, "at": pos * n + rows}
+        bias.reshape(-1)[at] = 0.0
+        return {"pad": pad, "bias": bias, "flat": flat, "at": at}
 
     def _neighbour_attention(self, qkv, lp, att):
         n, d, nh = qkv.shape[0], self.d, self.heads

@@ -260,7 +260,8 @@ class OnboardPlanner:
         feat = self.policy.encoder(g.features, g.nbr, g.edge, g.robot)
         t2 = time.perf_counter()
         prev = feat if self.prev_feature is None else self.prev_feature
-        cond = np.stack([prev, feat])
+        cond = np.empty((2, feat.shape[0]), np.float32)
+        cond[0], cond[1] = prev, feat
         if noise is not None and self.votes > 1:
             noise = np.asarray(noise)
             if noise.shape[0] != self.votes:
