@@ -63,17 +63,19 @@ def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
         assert min(ms.values()) > 0 and ms["total"] >= ms["graph"] + ms["encoder"]
     assert res["speedup_vs_teacher"] == round(res["teacher"]["ms_per_call"]["total"] / res["ms_per_call"]["total"], 2)
     assert res["target_ms"] == 4.0 and res["within_target"] == (res["ms_per_call"]["total"] <= 4.0)
-    # fresh weights: a student with a quarter of the preset's noise-model layers (as the shipped
-    # one), against the full preset at 10 steps
+    # fresh weights: a student with a quarter of the preset's noise-model layers and half of its
+    # encoder layers (as the shipped one), against the full preset at 10 steps
     assert res["noise_layers"] == 1 and res["teacher"]["noise_layers"] == 4
-    assert res["encoder_layers"] == res["teacher"]["encoder_layers"] == 4
+    assert res["encoder_layers"] == 2 and res["teacher"]["encoder_layers"] == 4
 
-    full = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2, noise_layers=4)
+    full = bench_onboard(config="cpu", map="generated:1:0", warm_steps=2, calls=2, noise_layers=4, encoder_layers=4)
     assert full["size"] == "cpu" and full["noise_layers"] == 4 and full["ddim_steps"] == 1
+    assert full["encoder_layers"] == 4 and full["teacher"]["encoder_layers"] == 4
     assert full["teacher"]["noise_layers"] == 4 and full["teacher"]["ddim_steps"] == 10
     assert full["params"] > res["params"]
-    with pytest.raises(DareError, match="--noise-layers"):
-        bench_onboard(weights=str(tmp_path / "w.npz"), noise_layers=2)
+    for flag in ("noise_layers", "encoder_layers"):
+        with pytest.raises(DareError, match="--" + flag.replace("_", "-")):
+            bench_onboard(weights=str(tmp_path / "w.npz"), **{flag: 2})
 
 
 def test_bench_expert_workers_run_their_shares_side_by_side():

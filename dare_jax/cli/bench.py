@@ -120,14 +120,16 @@ def one_thread() -> None:
 def onboard(weights: str | None = None, config: str = "paper",
             map_spec: Annotated[str | None, tyro.conf.arg(name="map")] = None,
             ddim_steps: int | None = None, teacher: str | None = None, teacher_steps: int = 10,
-            votes: int | None = None, noise_layers: int | None = None, calls: int = 10, seed: int = 0,
+            votes: int | None = None, noise_layers: int | None = None, encoder_layers: int | None = None,
+            calls: int = 10, seed: int = 0,
             json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """The NumPy onboard planner: ms per plan() call (graph update, encoder, sampler), one thread.
 
     Times the planner of ``--weights`` and its 10-step teacher on the same frames:
     ``--teacher FILE``, or the same weights at ``--teacher-steps``. Unset, fresh ``--config``
     weights: a student as the shipped one is made (one DDIM step, a quarter of the preset's
-    noise-model layers; ``--noise-layers``) against the full preset at ``--teacher-steps``. The JSON holds both, the
+    noise-model layers and half of its encoder layers; ``--noise-layers``, ``--encoder-layers``)
+    against the full preset at ``--teacher-steps``. The JSON holds both, the
     speed-up and the preset's target (paper 20 ms, cpu 4 ms). Sets OMP/OpenBLAS/MKL threads
     to 1 before NumPy loads its BLAS (run it in a fresh process).
 
@@ -142,6 +144,8 @@ def onboard(weights: str | None = None, config: str = "paper",
         noise_layers: with fresh weights, the student's noise-model layers of the preset's (as
             ``distill --noise-layers``; unset: a quarter, as the shipped student; the preset's
             own count: a full-size student), timed against the full preset's teacher.
+        encoder_layers: with fresh weights, the student's encoder layers of the preset's (as
+            ``distill --encoder-layers``; unset: half, as the shipped student).
         calls: timed frames.
         seed: seed of the weights and the sampling.
         json_out: one line of JSON.
@@ -149,7 +153,8 @@ def onboard(weights: str | None = None, config: str = "paper",
     from dare_jax.evaluation.onboard_bench import bench_onboard as run
 
     res = run(weights=weights, config=config, map=map_spec, ddim_steps=ddim_steps, calls=calls, seed=seed,
-              teacher=teacher, teacher_steps=teacher_steps, votes=votes, noise_layers=noise_layers)
+              teacher=teacher, teacher_steps=teacher_steps, votes=votes, noise_layers=noise_layers,
+              encoder_layers=encoder_layers)
     res["threads"] = {v: os.environ.get(v) for v in THREAD_VARIABLES}
     emit(res, json_out)
 

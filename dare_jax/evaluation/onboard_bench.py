@@ -30,9 +30,11 @@ from dare_jax.maps.sources import dare_maps_dir
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _fresh_weights(config: str, cfg, folder: Path, seed: int, noise_layers: int) -> tuple[Path, Path]:
+def _fresh_weights(config: str, cfg, folder: Path, seed: int, noise_layers: int,
+                   encoder_layers: int) -> tuple[Path, Path]:
     """Fresh weights of the ``config`` preset written to ``folder``: (a student keeping
-    ``noise_layers`` of its noise-model layers, ``model.policy.thin_params``; the full preset)."""
+    ``noise_layers`` of its noise-model layers and ``encoder_layers`` of its encoder layers,
+    ``model.policy.thin_params``; the full preset)."""
     import dataclasses
 
     from dare_jax.core.model_config import preset
@@ -42,7 +44,7 @@ def _fresh_weights(config: str, cfg, folder: Path, seed: int, noise_layers: int)
     mc, _ = preset(config)
     params = fresh_params(mc, cfg, seed)
     meta = {"note": "freshly initialised (bench)"}
-    smc = dataclasses.replace(mc, noise_layers=noise_layers)
+    smc = dataclasses.replace(mc, noise_layers=noise_layers, enc_layers=encoder_layers)
     return (export_params(thin_params(params, mc, smc), smc, cfg, folder / "student.npz", meta=meta),
             export_params(params, mc, cfg, folder / "teacher.npz", meta=meta))
 
@@ -63,9 +65,11 @@ def guidepost_hop(graph) -> int | None:
     return node
 
 
-# fresh weights time the student the shipped recipe makes at that size: one DDIM step and a
-# quarter of the preset's noise-model layers (the shipped `cpu` student keeps 1 of 4)
+# fresh weights time the student the shipped recipe makes at that size: one DDIM step, a
+# quarter of the preset's noise-model layers and half of its encoder layers (the shipped
+# `cpu` student keeps 1 of 4 and 2 of 4)
 FRESH_STUDENT_SHARE = 4
+FRESH_STUDENT_ENCODER_SHARE = 2
 
 
 def preset_layers(config: str) -> int:
@@ -78,6 +82,18 @@ def preset_layers(config: str) -> int:
 def fresh_student_layers(config: str) -> int:
     """Noise-model layers of the fresh student ``bench_onboard`` times by default."""
     return max(1, preset_layers(config) // FRESH_STUDENT_SHARE)
+
+
+def preset_encoder_layers(config: str) -> int:
+    """The ``config`` preset's encoder layers."""
+    from dare_jax.core.model_config import preset
+
+    return preset(config)[0].enc_layers
+
+
+def fresh_student_encoder_layers(config: str) -> int:
+    """Encoder layers of the fresh student ``bench_onboard`` times by default."""
+    return max(1, preset_encoder_layers(config) // FRESH_STUDENT_ENCODER_SHARE)
 
 
 # ms a call the onboard planner should stay under, one thread, per preset (the paper's
@@ -108,14 +124,15 @@ def _summary(rows: list[dict]) -> dict:
 def bench_onboard(weights: str | None = None, config: str = "paper", map: str | None = None,
                   ddim_steps: int | None = None, warm_steps: int = 40, calls: int = 10, seed: int = 0,
                   teacher: str | None = None, teacher_steps: int = 10, votes: int | None = None,
-                  noise_layers: int | None = None) -> dict:
+                  noise_layers: int | None = None, encoder_layers: int | None = None) -> dict:
     """ms per ``plan()`` call split into graph update, encoder and sampler (medians over
     ``calls`` consecutive frames) of the planner of ``weights`` (fresh weights of ``config``
     size when None; ``ddim_steps`` None: the file's steps, 1 for fresh weights) and of its
     teacher on the same frames: ``teacher``'s file at its own steps, or (None) the same
     weights at ``teacher_steps``, which times a teacher of the same size. Fresh weights time
-    a student with ``noise_layers`` of the preset's noise-model layers (None: a quarter,
-    ``fresh_student_layers``, as the shipped student) against the full preset at
+    a student with ``noise_layers`` of the preset's noise-model layers and ``encoder_layers``
+    of its encoder layers (None: a quarter and a half, ``fresh_student_layers`` and
+    ``fresh_student_encoder_layers``, as the shipped student) against the full preset at
     ``teacher_steps``. ``votes`` None: the file's."""
     import functools
 
@@ -134,14 +151,17 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
         map = str(default) if default.is_file() else "generated:1:0"
     names, free, start = resolve_maps(map, cfg, limit=1)
     with tempfile.TemporaryDirectory() as tmp:
-        if noise_layers is not None and (weights or teacher):
-            raise DareError("--noise-layers thins fresh weights: leave out --weights and --teacher")
+        for flag, value in (("--noise-layers", noise_layers), ("--encoder-layers", encoder_layers)):
+            if value is not None and (weights or teacher):
+                raise DareError(f"{flag} thins fresh weights: leave out --weights and --teacher")
         path, slow_path = Path(weights) if weights else None, None  # slow_path: a fresh full-size teacher
         if weights is None and teacher is None:
-            path, slow_path = _fresh_weights(config, cfg, Path(tmp), seed,
-                                             noise_layers if noise_layers is not None else fresh_student_layers(config))
-        elif weights is None:
-            path = _fresh_weights(config, cfg, Path(tmp), seed, preset_layers(config))[0]  # all its layers
+            path, slow_path = _fresh_weights(
+                config, cfg, Path(tmp), seed,
+                noise_layers if noise_layers is not None else fresh_student_layers(config),
+                encoder_layers if encoder_layers is not None else fresh_student_encoder_layers(config))
+        elif weights is None:  # all its layers
+            path = _fresh_weights(config, cfg, Path(tmp), seed, preset_layers(config), preset_encoder_layers(config))[0]
         t = time.perf_counter()
         planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps or (None if weights else 1), seed=seed,
                                            votes=votes)
