@@ -27,7 +27,14 @@ from dare_jax.evaluation.stats import seed_averaged_comparison  # noqa: E402
 def distances(files: list[Path], planner: str) -> tuple[list[str], np.ndarray]:
     maps, rows = None, []
     for f in files:
-        res = json.loads(f.read_text())
+        try:
+            res = json.loads(f.read_text())
+        except OSError as e:
+            raise SystemExit(f"{f}: cannot read it ({e.strerror or e})") from None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"{f}: not JSON ({e.msg}, line {e.lineno})") from None
+        if not isinstance(res, dict) or not isinstance(res.get("planners"), dict):
+            raise SystemExit(f"{f}: not a dare-jax evaluate results.json (no \"planners\")")
         if planner not in res["planners"]:
             raise SystemExit(f"{f}: no planner {planner!r} (has {', '.join(res['planners'])})")
         eps = {e["map"]: e["distance_m"] for e in res["planners"][planner]["episodes"]}

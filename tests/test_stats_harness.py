@@ -49,6 +49,34 @@ def test_seed_averaged_comparison():
         seed_averaged_comparison(a, b[:, :10])
 
 
+def test_compare_seeds_script_pairs_results_and_names_a_bad_file(tmp_path, capsys):
+    """experiments/compare_seeds.py: the seed-averaged comparison of two sides' results.json
+    files, and one line naming the file when one is missing or not a results file."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "compare_seeds.py"
+    spec = importlib.util.spec_from_file_location("compare_seeds", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def results(name, dist):
+        f = tmp_path / f"{name}.json"
+        eps = [{"map": f"{i}.png", "distance_m": d} for i, d in enumerate(dist)]
+        f.write_text(json.dumps({"planners": {"dare": {"episodes": eps}}}))
+        return str(f)
+
+    a = [results("a0", [500, 510, 600]), results("a1", [502, 508, 590])]
+    b = [results("b0", [520, 515, 610])]
+    mod.main(["compare_seeds.py", *a, "--vs", *b])
+    out = json.loads(capsys.readouterr().out)
+    assert out["maps"] == 3 and out["seeds_a"] == 2 and out["mean_diff_m"] == pytest.approx(np.mean([501 - 520, 509 - 515, 595 - 610]))
+    (tmp_path / "bad.json").write_text("{")
+    for bad, says in ((str(tmp_path / "none.json"), "cannot read it"), (str(tmp_path / "bad.json"), "not JSON")):
+        with pytest.raises(SystemExit, match=says):
+            mod.main(["compare_seeds.py", bad, "--vs", *b])
+
+
 def test_path_anatomy_splits_new_and_revisit_hops():
     # 5-wide lattice, 4 m spacing: 0 -> 1 -> 2 (new), back to 1 (revisit, A-B-A reversal),
     # a repeated slot (no hop), 1 -> 6 (new), 6 -> 0 (diagonal revisit, not a reversal)
