@@ -489,3 +489,54 @@ def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, s
         assert name == "export" or args.get("resume", name == "demos"), f"{name} does not resume"
         made.add(str(args["out"]))
     capsys.readouterr()
+
+
+GPU_RECIPE = RECIPE.parent / "gpu_paper.sh"
+
+
+@pytest.mark.parametrize("smoke", ["", "1"])
+def test_gpu_recipe_parses_and_exports_its_own_run(monkeypatch, capsys, smoke):
+    """The GPU recipe's `run` commands parse with today's flags (and their ranges): the train
+    step's bench, a training sized to the budget from its samples/s (warm-up, validation and
+    checkpoints scaled to it) and the export of that run; a bad verb or a folder that is not
+    a corpus gets its usage or one line, and a non-zero exit."""
+    import inspect
+    import shlex
+    import subprocess
+    import sys
+
+    import dare_jax.cli as cli
+    from dare_jax.cli.flags import check
+
+    env = {**os.environ, "GPU_DRY_RUN": "1", "GPU_SMOKE": smoke, "GPU_SPS": "512", "GPU_TRAIN_S": "100",
+           "GPU_PYTHON": sys.executable}
+    out = subprocess.run(["bash", str(GPU_RECIPE), "run", "out"], capture_output=True, text=True, check=True,
+                         env=env).stdout
+    calls = []
+
+    def recorded(fn):
+        def run(*args, **kwargs):
+            bound = inspect.signature(fn).bind(*args, **kwargs).arguments
+            for name, value in bound.items():
+                check(name, value)
+            calls.append((fn.__name__, bound))
+        return functools.wraps(fn)(run)
+
+    monkeypatch.setattr(cli, "checked", recorded)
+    monkeypatch.setattr(cli, "_setup", lambda command: None)
+    for line in out.splitlines():
+        words = shlex.split(line)
+        assert words[0] == "dare-jax" and cli.main(words[1:]) == 0, line
+    assert [c[0] for c in calls] == ["train", "train", "export"]  # bench train, train, export
+    bench, train, export = (c[1] for c in calls)
+    batch = 8 if smoke else 256
+    assert bench["batch"] == train["batch"] == batch and train["config"] == ("test" if smoke else "paper")
+    assert train["steps"] == 100 * 512 // batch and train["rollout_every"] == 0
+    sets = dict(kv.split("=") for kv in train["set"])
+    assert sets["warmup_steps"] == str(train["steps"] // 20) and sets["ckpt_every"] == str(train["steps"] // 4)
+    assert str(export["run"]) == str(train["out"]) and export["which"] == "latest"
+    capsys.readouterr()
+    for args, says in ((["foo", "x"], "usage"), (["pack", "nowhere"], "not a corpus folder"),
+                       (["unpack", "nowhere", "w.npz"], "no paper.npz.part-")):
+        r = subprocess.run(["bash", str(GPU_RECIPE), *args], capture_output=True, text=True, env=env)
+        assert r.returncode != 0 and says in r.stderr, (args, r.stderr)
