@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The `paper` preset trained on one GPU for a fixed wall-clock budget, and what comes back
-# to a CPU-only machine: the exported weights (in parts of at most 15 MiB, with their
-# SHA-256), the run's metrics and model card, and the step's throughput on that GPU.
+# to a CPU-only machine: the exported weights (in parts of at most 15 MiB: a device call
+# returns at most 8 files of 16 MiB), the run's metrics and model card, and summary.json
+# (the device, the step's throughput on it, the training's status, the weights' SHA-256).
 #
 #   experiments/recipes/gpu_paper.sh pack CORPUS     # here: .gpu/ <- the corpus + the wheels the GPU machine lacks
 #   experiments/recipes/gpu_paper.sh run OUT         # there, in the repository's root, with .gpu/ beside it
@@ -84,9 +85,11 @@ run)
                 .gpu/wheels/*.whl
             export PYTHONPATH="$PYTHONPATH:$site"
         fi
+        work=${TMPDIR:-/tmp}/dare-gpu-work
+        rm -rf "$run" "$work"
+        mkdir -p "$work"
         { nvidia-smi -L 2>&1 || true; "$PY" -c "import jax; print('jax', jax.__version__, jax.devices())"; } \
-            > "$out/device.txt" 2>&1
-        rm -rf "$run"
+            > "$work/device.txt" 2>&1
     fi
     # throughput of the full train step at this batch, compile excluded
     if [[ -n ${GPU_DRY_RUN:-} ]]; then
@@ -94,8 +97,8 @@ run)
         dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS --diffusion-batch 4 --seed "$SEED" --json
     else
         dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS --diffusion-batch 4 --seed "$SEED" --json \
-            > "$out/bench_train.json"
-        sps=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['samples_per_s'])" "$out/bench_train.json")
+            > "$work/bench_train.json"
+        sps=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['samples_per_s'])" "$work/bench_train.json")
     fi
     steps=${GPU_STEPS:-$("$PY" -c "import sys; print(max(1, int(float(sys.argv[1]) * float(sys.argv[2]) / float(sys.argv[3]))))" \
         "$TRAIN_S" "$sps" "$BATCH")}
@@ -116,25 +119,30 @@ run)
     fi
     dare export "$run" --out "$run/paper.npz" --which latest $SAMPLER
     if [[ -z ${GPU_DRY_RUN:-} ]]; then
-        (cd "$run" && sha256sum paper.npz) > "$out/paper.npz.sha256"
         split -b 15M -d "$run/paper.npz" "$out/paper.npz.part-"
         cp "$run/paper.md" "$out/paper.md"
         cp "$run/metrics.jsonl" "$out/metrics.jsonl"
-        printf '{"train_status": %d, "planned_steps": %d, "bench_samples_per_s": %s, "train_s": %d, "batch": %d}\n' \
-            "$rc" "$steps" "$sps" "$TRAIN_S" "$BATCH" > "$out/summary.json"
+        "$PY" - "$work" "$run/paper.npz" "$rc" "$steps" "$TRAIN_S" "$BATCH" > "$out/summary.json" <<'PY'
+import hashlib, json, sys
+work, weights, rc, steps, train_s, batch = sys.argv[1:]
+print(json.dumps({"train_status": int(rc), "planned_steps": int(steps), "train_s": int(train_s), "batch": int(batch),
+                  "bench": json.load(open(f"{work}/bench_train.json")),
+                  "device": open(f"{work}/device.txt").read().splitlines(),
+                  "sha256": hashlib.sha256(open(weights, "rb").read()).hexdigest()}, indent=1))
+PY
         ls -l "$out"
     fi
     ;;
 unpack)
     dir=$2 weights=$3
     compgen -G "$dir/paper.npz.part-*" > /dev/null || { echo "gpu_paper.sh: $dir holds no paper.npz.part-* files" >&2; exit 1; }
-    [[ -f $dir/paper.npz.sha256 ]] || { echo "gpu_paper.sh: $dir has no paper.npz.sha256" >&2; exit 1; }
+    [[ -f $dir/summary.json ]] || { echo "gpu_paper.sh: $dir has no summary.json (its checksum)" >&2; exit 1; }
     cat "$dir"/paper.npz.part-* > "$weights"
-    want=$(cut -d' ' -f1 "$dir/paper.npz.sha256")
+    want=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1])).get('sha256', ''))" "$dir/summary.json")
     got=$(sha256sum "$weights" | cut -d' ' -f1)
     if [[ $want != "$got" ]]; then
         rm -f "$weights"
-        echo "gpu_paper.sh: the joined parts do not match paper.npz.sha256 (a part is missing or cut short)" >&2
+        echo "gpu_paper.sh: the joined parts do not match the checksum in $dir/summary.json (a part is missing or cut short)" >&2
         exit 1
     fi
     [[ -f $dir/paper.md ]] && cp "$dir/paper.md" "${weights%.npz}.md"
