@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # The `paper` preset trained on one GPU for a fixed wall-clock budget, and what comes back
 # to a CPU-only machine: the exported weights (in parts of at most 15 MiB: a device call
-# returns at most 8 files of 16 MiB), the run's metrics and model card, and summary.json
-# (the device, the step's throughput on it, the training's status, the weights' SHA-256).
+# returns at most 8 files of 16 MiB), the run's metrics and model card, its log, and
+# summary.json (the device, the step's throughput on it, the training's status, the
+# weights' SHA-256). The GPU image's JAX may be newer than the project's pin; `run` uses it
+# as it is, and the log shows where it differs.
 #
 #   experiments/recipes/gpu_paper.sh pack CORPUS     # here: .gpu/ <- the corpus + the wheels the GPU machine lacks
 #   experiments/recipes/gpu_paper.sh run OUT         # there, in the repository's root, with .gpu/ beside it
@@ -78,6 +80,7 @@ run)
     if [[ -z ${GPU_DRY_RUN:-} ]]; then
         [[ -f .gpu/corpus/manifest.json ]] || { echo "gpu_paper.sh: no .gpu/corpus here (run 'pack' first and carry .gpu)" >&2; exit 1; }
         mkdir -p "$out"
+        exec > >(tee "$out/run.log") 2>&1  # the whole run's output comes back too
         export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
         if compgen -G ".gpu/wheels/*.whl" > /dev/null; then
             site=${TMPDIR:-/tmp}/dare-gpu-site
