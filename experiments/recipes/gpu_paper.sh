@@ -68,6 +68,13 @@ pack)
     ;;
 run)
     out=$2
+    if [[ -z ${GPU_DRY_RUN:-} && -z ${GPU_LOGGED:-} ]]; then
+        [[ -f .gpu/corpus/manifest.json ]] || { echo "gpu_paper.sh: no .gpu/corpus here (run 'pack' first and carry .gpu)" >&2; exit 1; }
+        mkdir -p "$out"
+        # the whole run's output comes back too: the same run, its output through tee
+        GPU_LOGGED=1 bash "$0" run "$out" 2>&1 | tee "$out/run.log"
+        exit "${PIPESTATUS[0]}"
+    fi
     run=${TMPDIR:-/tmp}/dare-gpu-run
     dare() {
         if [[ -n ${GPU_DRY_RUN:-} ]]; then
@@ -78,9 +85,6 @@ run)
         fi
     }
     if [[ -z ${GPU_DRY_RUN:-} ]]; then
-        [[ -f .gpu/corpus/manifest.json ]] || { echo "gpu_paper.sh: no .gpu/corpus here (run 'pack' first and carry .gpu)" >&2; exit 1; }
-        mkdir -p "$out"
-        exec > >(tee "$out/run.log") 2>&1  # the whole run's output comes back too
         export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
         if compgen -G ".gpu/wheels/*.whl" > /dev/null; then
             site=${TMPDIR:-/tmp}/dare-gpu-site
@@ -114,8 +118,9 @@ run)
         dare train --data .gpu/corpus --out "$run" --config $CONFIG --batch "$BATCH" --steps "$steps" --seed "$SEED" \
             --rollout-every 0 --set $TRAIN_SET
     else
-        # the guard: the budget plus the compile and a margin; SIGINT makes the run save and stop
-        timeout -s INT $((TRAIN_S + 120)) \
+        # the guard: the budget plus the compile and a margin; SIGINT makes the run save and
+        # stop (a minute later, SIGKILL: the export then reads the last quarter's checkpoint)
+        timeout -s INT -k 60 $((TRAIN_S + 120)) \
             "$PY" -m dare_jax train --data .gpu/corpus --out "$run" --config $CONFIG --batch "$BATCH" --steps "$steps" \
             --seed "$SEED" --rollout-every 0 --set $TRAIN_SET || rc=$?
         echo "gpu_paper.sh: train ended with status $rc ($steps steps planned at $sps samples/s)" >&2
