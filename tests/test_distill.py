@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +22,15 @@ STEPS = 6
 
 def _leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def _cli(capsys, *args) -> tuple[int, str]:
+    """``dare-jax ARGS`` in this process (no second JAX start): its status and what it wrote to stderr."""
+    from dare_jax.cli import main
+
+    capsys.readouterr()
+    rc = main([str(a) for a in args])
+    return rc, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +74,7 @@ def test_the_loss_is_zero_for_a_student_that_samples_as_its_teacher(teacher):
     assert float(jnp.min(distill_loss(tmc, tmc, tc_f, moved, tparams, g, keys))) > 1e-3
 
 
-def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_corpus, teacher, tmp_path):
+def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_corpus, teacher, tmp_path, capsys):
     from dare_jax.model.planner import load_dare
     from dare_jax.onboard.planner import OnboardPlanner
     from dare_jax.train.weights import load_run_params, load_weights
@@ -115,14 +122,12 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
     # exported, the student is a one-step DARE file for the JAX and the NumPy planners, with its
     # teacher's sampler settings unless export is given others
     out = tmp_path / "student.npz"
-    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(out)],
-                   check=True, capture_output=True)
+    assert _cli(capsys, "export", full, "--out", out)[0] == 0
     assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step, majority of 3")
     planner = OnboardPlanner.from_file(out, seed=0)
     assert planner.policy.ddim_steps == 1 and (planner.votes, planner.temperature, planner.hot_after) == (3, 0.5, 2)
     one = tmp_path / "one.npz"
-    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(full), "--out", str(one), "--votes", "1",
-                    "--no-card"], check=True, capture_output=True)
+    assert _cli(capsys, "export", full, "--out", one, "--votes", "1", "--no-card")[0] == 0
     assert OnboardPlanner.from_file(one, seed=0).votes == 1
     card = out.with_suffix(".md").read_text()
     assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 step," in card
@@ -130,15 +135,14 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
             f"--config test --seed 0 --steps {STEPS}") in card
 
 
-def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(tmp_path / "none.npz"), "--data",
-                        str(tiny_corpus), "--out", str(tmp_path / "s"), "--config", "test"],
-                       capture_output=True, text=True)
-    assert r.returncode != 0 and "Traceback" not in r.stderr
-    assert "none.npz" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path, capsys):
+    rc, err = _cli(capsys, "distill", tmp_path / "none.npz", "--data", tiny_corpus, "--out", tmp_path / "s",
+                   "--config", "test")
+    assert rc != 0 and "Traceback" not in err
+    assert "none.npz" in err and len(err.strip().splitlines()) == 1
 
 
-def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_layers(tiny_corpus, teacher, tmp_path):
+def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_layers(tiny_corpus, teacher, tmp_path, capsys):
     """``--noise-layers``: the student's noise model keeps some of its teacher's layers (first
     and last, evenly spaced between), trains, resumes exactly, and its card's command says so;
     more layers than the teacher's, or another width, is refused."""
@@ -179,8 +183,7 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
     for a, b in zip(_leaves(tparams["encoder"]), _leaves(student["encoder"])):
         np.testing.assert_array_equal(a, b)
     out = tmp_path / "thin.npz"
-    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(run), "--out", str(out)], check=True,
-                   capture_output=True)
+    assert _cli(capsys, "export", run, "--out", out)[0] == 0
     from dare_jax.model.export import load_weights as load_file
 
     assert load_file(out, TINY)[0].noise_layers == 1
@@ -190,13 +193,12 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
     assert "--teacher-steps 5 --noise-layers 1 --data" in card and "its 1 noise-model layer started as the teacher's layer 0 of 2" in card
     assert "noise model x 1 layer," in card
 
-    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(teacher), "--data", str(tiny_corpus),
-                        "--out", str(tmp_path / "more"), "--config", "test", "--noise-layers", "3"],
-                       capture_output=True, text=True)
-    assert r.returncode != 0 and "Traceback" not in r.stderr and "--noise-layers 3" in r.stderr
+    rc, err = _cli(capsys, "distill", teacher, "--data", tiny_corpus, "--out", tmp_path / "more", "--config", "test",
+                   "--noise-layers", "3")
+    assert rc != 0 and "Traceback" not in err and "--noise-layers 3" in err
 
 
-def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, teacher, tmp_path):
+def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, teacher, tmp_path, capsys):
     """``--encoder-layers``: the student's encoder keeps some of its teacher's layers and
     trains (on the sample loss and its features' error); it exports, plans on the NumPy
     planner with that many layers, and its card's command and cell say so. A frozen thinner
@@ -219,8 +221,7 @@ def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, tea
     recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["loss"]) for r in recs if r["kind"] == "train")
     out = tmp_path / "enc.npz"
-    subprocess.run([sys.executable, "-m", "dare_jax", "export", str(run), "--out", str(out)], check=True,
-                   capture_output=True)
+    assert _cli(capsys, "export", run, "--out", out)[0] == 0
     assert load_file(out, TINY)[0].enc_layers == 1
     planner = OnboardPlanner.from_file(out, seed=0)
     assert len(planner.policy.encoder.layers) == 1
@@ -231,7 +232,6 @@ def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, tea
     with pytest.raises(DareError, match="distill_features must be positive"):
         train("test", [tiny_corpus], [RunSpec(tmp_path / "frozen", 0, 1e-3)], steps=STEPS,
               overrides={**FAST, "enc_layers": 1, "distill_features": 0.0}, progress=False, teacher=str(teacher))
-    r = subprocess.run([sys.executable, "-m", "dare_jax", "distill", str(teacher), "--data", str(tiny_corpus),
-                        "--out", str(tmp_path / "more"), "--config", "test", "--encoder-layers", "3"],
-                       capture_output=True, text=True)
-    assert r.returncode != 0 and "Traceback" not in r.stderr and "--encoder-layers 3" in r.stderr
+    rc, err = _cli(capsys, "distill", teacher, "--data", tiny_corpus, "--out", tmp_path / "more", "--config", "test",
+                   "--encoder-layers", "3")
+    assert rc != 0 and "Traceback" not in err and "--encoder-layers 3" in err
