@@ -28,10 +28,11 @@ def main(argv: list[str]) -> None:
     out, files = Path(argv[1]), [Path(a) for a in argv[2:]]
     runs = [json.loads(f.read_text()) for f in files]
     base = runs[0]
-    key = lambda r: (r["config"]["maps"], r["config"]["n_maps"], r["config"]["seed"], r["config"]["max_steps"])  # noqa: E731
+    key = lambda r: (r["config"]["maps"], r["config"].get("skip_maps", 0), r["config"]["n_maps"],  # noqa: E731
+                     r["config"]["seed"], r["config"]["max_steps"])
     for f, r in zip(files[1:], runs[1:]):
         if key(r) != key(base):
-            raise SystemExit(f"{f}: different maps/seed/step cap than {files[0]}: {key(r)} vs {key(base)}")
+            raise SystemExit(f"{f}: different maps/skip/seed/step cap than {files[0]}: {key(r)} vs {key(base)}")
         base["planners"].update(r["planners"])
     base["config"]["combined_from"] = [str(f) for f in files]
     out.mkdir(parents=True, exist_ok=True)

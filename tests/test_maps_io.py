@@ -47,3 +47,24 @@ def test_grey_values_that_do_not_fit_8_bits_are_refused_by_name():
         preprocess_image(img, CFG, name="mine.png")
     with pytest.raises(MapError, match="integer grey values"):
         preprocess_image(_image().astype(np.float32), CFG, name="mine.png")
+
+
+def test_skip_maps_leaves_out_the_first_files_in_name_order(tmp_path):
+    """``resolve_maps(..., skip=N)`` (``evaluate`` and ``demos --skip-maps``): the maps after
+    the first N file names, then at most ``limit``; a skip that leaves none is one clear error."""
+    from dare_jax.maps.sources import resolve_maps
+
+    for i in range(5):  # the inner wall moves with i, so each map is told apart by its free cells
+        img = _image()
+        img[2:30, 25:27] = FREE_PX
+        img[2:30, 4 + 6 * i:6 + 6 * i] = WALL_PX
+        Image.fromarray(img).save(tmp_path / f"{i}.png")
+    names, free, start = resolve_maps(str(tmp_path), CFG)
+    assert names == [f"{i}.png" for i in range(5)]
+    for skip, limit, want in ((0, 2, [0, 1]), (2, None, [2, 3, 4]), (1, 3, [1, 2, 3]), (3, 9, [3, 4])):
+        got = resolve_maps(str(tmp_path), CFG, limit, skip=skip)
+        assert got[0] == [f"{i}.png" for i in want]
+        np.testing.assert_array_equal(got[1], free[want])
+        np.testing.assert_array_equal(got[2], start[want])
+    with pytest.raises(MapError, match="--skip-maps 5 leaves none of the 5 maps"):
+        resolve_maps(str(tmp_path), CFG, skip=5)

@@ -44,7 +44,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              max_frontiers: int | None = None, sensor_footprint: int = 1,
              weights: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
              sampler: Literal["ddim", "ddpm"] = "ddim", ddim_steps: int | None = None, votes: int | None = None,
-             temperature: float | None = None, hot_after: int | None = None) -> None:
+             temperature: float | None = None, hot_after: int | None = None, skip_maps: int = 0) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     The learned planners ``dare`` and ``ariadne`` run their shipped weights unless
@@ -56,7 +56,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
             ground-truth planner), dare, ariadne.
         maps: a folder of DARE map PNGs, one PNG, or ``generated:N:SEED``.
         out: folder for results.json, table.md, distances.png and gifs/.
-        limit: evaluate the first N maps only (in file-name order).
+        limit: evaluate the first N maps only (in file-name order, after ``--skip-maps``).
         max_steps: the step cap of an episode; an episode that reaches it is marked "capped".
         seed: evaluation seed (the same keys for every planner: a paired comparison).
         batch: episodes rolled out together in one compiled batch.
@@ -76,6 +76,8 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
             paper; unset: the file's).
         hot_after: temperature 1 on a node the robot stands on for the N-th time (0 never;
             unset: the file's).
+        skip_maps: leave out the first N maps (``--skip-maps 100 --limit 100`` on the DARE
+            train maps: the 100 tuning maps after the 100 evaluation stand-ins).
     """
     import dataclasses
 
@@ -91,7 +93,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
                      "temperature": temperature, "hot_after": hot_after},
             "ariadne": {"weights": files.get("ariadne")}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
-        planner_options=opts)
+        planner_options=opts, skip=skip_maps)
     print((out / "table.md").read_text())
     print(f"wrote {out}/results.json, table.md, distances.png" + (", gifs/" if gif else ""))
 

@@ -67,11 +67,7 @@ def generate(maps: str, episodes: int, seed: int, out: Path, cfg: EnvConfig, sha
     (``planners.takeover``); an episode DARE finishes before the takeover is counted as
     failed with reason "finished before takeover".
     """
-    names, free, start = resolve_maps(maps, cfg, None if limit_maps is None else skip_maps + limit_maps)
-    if skip_maps:
-        if skip_maps >= len(names):
-            raise DareError(f"--skip-maps {skip_maps} leaves none of the {len(names)} maps of {maps}")
-        names, free, start = names[skip_maps:], free[skip_maps:], start[skip_maps:]
+    names, free, start = resolve_maps(maps, cfg, limit_maps, skip=skip_maps)
     if first_episode < 0:
         raise DareError(f"--first-episode must be >= 0, got {first_episode}")
     part = episode_range(episodes, shard)

@@ -69,15 +69,16 @@ def run_planner(planner, free, start, cfg: EnvConfig, seed: int, batch: int, rec
 
 def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: int = 0,
              limit: int | None = None, batch: int = 64, gif: bool = False, gif_limit: int | None = None,
-             versus: str | None = None, planner_options: dict | None = None) -> dict:
+             versus: str | None = None, planner_options: dict | None = None, skip: int = 0) -> dict:
     if not planners:
         raise DareError("no planners given")
     planner_objs = {p: get_planner(p, cfg, **(planner_options or {}).get(p, {})) for p in planners}
-    names, free, start = resolve_maps(maps, cfg, limit)
+    names, free, start = resolve_maps(maps, cfg, limit, skip=skip)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results = {"planners": {}, "config": {
-        "env": cfg.to_dict(), "maps": maps, "n_maps": len(names), "seed": seed, "max_steps": cfg.max_steps,
+        "env": cfg.to_dict(), "maps": maps, "skip_maps": skip, "n_maps": len(names), "seed": seed,
+        "max_steps": cfg.max_steps,
         "batch": batch, "device": jax.devices()[0].device_kind, "jax": jax.__version__,
     }}
     if versus is not None and versus not in planners:

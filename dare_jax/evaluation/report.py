@@ -41,7 +41,8 @@ def markdown_table(results: dict, versus: str | None = None) -> str:
     opt = p.get("optimal", {}).get("mean_m")
     versus, comp = comparisons(results, versus)
     cfg = results["config"]
-    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
+    after = f" after its first {cfg['skip_maps']}" if cfg.get("skip_maps") else ""
+    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps{after}), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
     head = "| planner | distance (m) | success | steps | gap to optimal | paper (m) |"
     sep = "|---|---|---|---|---|---|"
     if versus:
@@ -94,8 +95,9 @@ def bar_chart(results: dict, path: Path) -> None:
                         textcoords="offset points", ha="center", fontsize=7, color="#b03030")
     ax.set_xticks(x, names)
     ax.set_ylabel("travel distance to finish (m)")
-    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}, "
-                 f"step cap {results['config']['max_steps']}", fontsize=9)
+    skip = results["config"].get("skip_maps", 0)
+    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}"
+                 f"{f' after its first {skip}' if skip else ''}, step cap {results['config']['max_steps']}", fontsize=9)
     ax.legend(fontsize=8)
     rate = [100 * p[n]["success_rate"] for n in names]
     ax_s.bar(x, rate, 0.6, color=["#3b6fb6" if r == 100 else "#b03030" for r in rate])

@@ -25,8 +25,13 @@ def dare_maps_dir() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "dare_maps" / "train"
 
 
-def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None):
-    """-> (names list[str], free bool[B, H, W], start int32[B, 2]) as NumPy arrays."""
+def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None, skip: int = 0):
+    """-> (names list[str], free bool[B, H, W], start int32[B, 2]) as NumPy arrays: the maps
+    of ``spec`` after leaving out the first ``skip`` (in file-name order: the first 100 DARE
+    train maps are the evaluation stand-ins, the next 100 the tuning maps), at most ``limit``."""
+    if skip < 0:
+        raise MapError(f"--skip-maps must be >= 0, got {skip}")
+    limit = None if limit is None else skip + limit
     if spec.startswith("generated:"):
         parts = spec.split(":")
         if len(parts) != 3 or not parts[1].isdigit() or not parts[2].lstrip("-").isdigit():
@@ -45,5 +50,9 @@ def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None):
         free, start = np.asarray(free), np.asarray(start)
     else:
         names, free, start = load_maps(spec, cfg, limit=limit)
+    if skip:
+        if skip >= len(names):
+            raise MapError(f"--skip-maps {skip} leaves none of the {len(names)} maps of {spec}")
+        names, free, start = names[skip:], free[skip:], start[skip:]
     validate_maps(free, start, names)
     return names, free, start
