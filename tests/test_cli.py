@@ -446,25 +446,15 @@ def test_reexec_on_tcmalloc_keeps_the_pid_and_the_command_line():
         assert out.strip().split(None, 2) == [str(p.pid), expect, "['a', 'b']"], out
 
 
-RECIPE = Path(__file__).resolve().parents[1] / "experiments" / "recipes" / "dare_cpu.sh"
-
-
-@pytest.mark.parametrize("smoke", ["", "1"])
-def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, smoke):
-    """Every command of the shipped files' recipe parses with today's flags (and their ranges),
-    and every file a command reads is made by an earlier command of the recipe (the authors'
-    maps are its one outside input); the steps are the corpus, training, DAgger, export and
-    distillation, in that order."""
+def _parsed_commands(monkeypatch, out: str) -> list[tuple[str, dict]]:
+    """Each ``dare-jax ...`` line of a script's dry run parsed by the CLI with today's flags and
+    their ranges, nothing run: (command function, its bound arguments) in order."""
     import inspect
     import shlex
-    import subprocess
 
     import dare_jax.cli as cli
     from dare_jax.cli.flags import check
 
-    out = subprocess.run(["bash", str(RECIPE), str(tmp_path / "r")], capture_output=True, text=True, check=True,
-                         env={**os.environ, "DARE_RECIPE_DRY_RUN": "1", "DARE_RECIPE_SMOKE": smoke,
-                              "DARE_MAPS_DIR": "maps"}).stdout
     calls = []
 
     def recorded(fn):
@@ -480,6 +470,24 @@ def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, s
     for line in out.splitlines():
         words = shlex.split(line)
         assert words[0] == "dare-jax" and cli.main(words[1:]) == 0, line
+    return calls
+
+
+RECIPE = Path(__file__).resolve().parents[1] / "experiments" / "recipes" / "dare_cpu.sh"
+
+
+@pytest.mark.parametrize("smoke", ["", "1"])
+def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, smoke):
+    """Every command of the shipped files' recipe parses with today's flags (and their ranges),
+    and every file a command reads is made by an earlier command of the recipe (the authors'
+    maps are its one outside input); the steps are the corpus, training, DAgger, export and
+    distillation, in that order."""
+    import subprocess
+
+    out = subprocess.run(["bash", str(RECIPE), str(tmp_path / "r")], capture_output=True, text=True, check=True,
+                         env={**os.environ, "DARE_RECIPE_DRY_RUN": "1", "DARE_RECIPE_SMOKE": smoke,
+                              "DARE_MAPS_DIR": "maps"}).stdout
+    calls = _parsed_commands(monkeypatch, out)
     assert [c[0] for c in calls] == ["demos", "train", "export", "demos", "train", "export", "distill", "export"]
     made = set()
     for name, args in calls:
@@ -500,33 +508,14 @@ def test_gpu_recipe_parses_and_exports_its_own_run(monkeypatch, capsys, smoke):
     step's bench, a training sized to the budget from its samples/s (warm-up, validation and
     checkpoints scaled to it) and the export of that run; a bad verb or a folder that is not
     a corpus gets its usage or one line, and a non-zero exit."""
-    import inspect
-    import shlex
     import subprocess
     import sys
-
-    import dare_jax.cli as cli
-    from dare_jax.cli.flags import check
 
     env = {**os.environ, "GPU_DRY_RUN": "1", "GPU_SMOKE": smoke, "GPU_SPS": "512", "GPU_TRAIN_S": "100",
            "GPU_PYTHON": sys.executable}
     out = subprocess.run(["bash", str(GPU_RECIPE), "run", "out"], capture_output=True, text=True, check=True,
                          env=env).stdout
-    calls = []
-
-    def recorded(fn):
-        def run(*args, **kwargs):
-            bound = inspect.signature(fn).bind(*args, **kwargs).arguments
-            for name, value in bound.items():
-                check(name, value)
-            calls.append((fn.__name__, bound))
-        return functools.wraps(fn)(run)
-
-    monkeypatch.setattr(cli, "checked", recorded)
-    monkeypatch.setattr(cli, "_setup", lambda command: None)
-    for line in out.splitlines():
-        words = shlex.split(line)
-        assert words[0] == "dare-jax" and cli.main(words[1:]) == 0, line
+    calls = _parsed_commands(monkeypatch, out)
     assert [c[0] for c in calls] == ["train", "train", "export"]  # bench train, train, export
     bench, train, export = (c[1] for c in calls)
     batch = 8 if smoke else 256
