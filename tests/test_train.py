@@ -614,3 +614,57 @@ def test_diffusion_batch_trains_several_noise_draws_on_one_encoding(tiny_corpus,
         TrainConfig(diffusion_batch=0)
     with pytest.raises(DareError, match="diffusion_batch applies to behaviour cloning"):
         TrainConfig(diffusion_batch=2, teacher_steps=10)
+
+
+def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_leaves_out(tiny_corpus, init_ema, tmp_path):
+    """``hop_loss`` w: a sample's loss is the diffusion loss plus w times the cross-entropy of
+    a linear head on its current belief feature for the expert's current hop; the head is
+    added fresh by ``--init`` from a file without it, and exported files leave it out."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from dare_jax.core.actions import decode_actions
+    from dare_jax.core.model_config import ModelConfig, preset
+    from dare_jax.data.reader import CorpusReader
+    from dare_jax.model.export import export_params, load_weights
+    from dare_jax.model.graph_batch import FlatGraph
+    from dare_jax.model.policy import DarePolicy, fresh_params, grow_params, hop_slots
+    from dare_jax.train.data import pack_batch
+    from dare_jax.train.step import per_sample_loss
+
+    mc, _ = preset("test")
+    hmc = dataclasses.replace(mc, hop_loss=0.25)
+    fresh = fresh_params(hmc, TINY, seed=0)
+    assert set(fresh) == {"encoder", "noise", "hop"}
+    assert fresh["hop"]["kernel"].shape == (mc.d_model, hop_slots(mc)) == (mc.d_model, 25)
+    plain = fresh_params(mc, TINY, seed=0)
+    for part in ("encoder", "noise"):  # the head leaves the other initial values as they were
+        for x, y in zip(_leaves(fresh[part]), _leaves(plain[part])):
+            np.testing.assert_array_equal(x, y)
+    params = {**init_ema, "hop": fresh["hop"]}
+    packs, actions = pack_batch(next(CorpusReader(tiny_corpus, TINY, "all").batches(3, seed=2)), TINY, 1, 64)
+    g = FlatGraph(**{k: jnp.asarray(v[0]) for k, v in packs.items()})
+    a = jnp.asarray(actions[0])
+    keys = jax.random.split(jax.random.key(7), a.shape[0])
+    base = np.asarray(per_sample_loss(mc, init_ema, g, a, keys, train=False), np.float64)
+    with_ce = np.asarray(per_sample_loss(hmc, params, g, a, keys, train=False), np.float64)
+    feats = np.asarray(DarePolicy(mc).apply({"params": init_ema}, g, method=DarePolicy.encode), np.float64)
+    current = feats.reshape(a.shape[0], mc.obs_horizon, -1)[:, -1]
+    logits = current @ np.asarray(params["hop"]["kernel"], np.float64) + np.asarray(params["hop"]["bias"], np.float64)
+    hop = decode_actions(np.asarray(actions[0])[:, mc.obs_horizon - 1])
+    log_p = logits - logits.max(1, keepdims=True)
+    log_p -= np.log(np.exp(log_p).sum(1, keepdims=True))
+    ce = -log_p[np.arange(len(hop)), hop]
+    assert ce.min() > 0
+    np.testing.assert_allclose(with_ce, base + 0.25 * ce, rtol=1e-5)
+
+    npz = export_params(params, hmc, TINY, tmp_path / "w.npz")
+    fmc, file_params, _ = load_weights(npz, TINY)
+    assert fmc == mc and set(file_params) == {"encoder", "noise"}
+    grown = grow_params(file_params, fresh, fmc, hmc)  # --init from the file into a model with the head
+    np.testing.assert_array_equal(grown["hop"]["kernel"], fresh["hop"]["kernel"])
+    np.testing.assert_array_equal(grown["encoder"]["embed"]["kernel"], file_params["encoder"]["embed"]["kernel"])
+    assert set(grow_params(params, init_ema, hmc, mc)) == {"encoder", "noise"}  # and back without it
+    with pytest.raises(DareError, match="hop_loss"):
+        ModelConfig(hop_loss=-1.0)

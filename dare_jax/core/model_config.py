@@ -58,6 +58,11 @@ class ModelConfig(JsonConfig):
     # by this before its embedding: the same function class (export folds it into the
     # embedding), but directions become visible to the optimiser from the first steps
     coord_scale: float = 1.0
+    # training only: > 0 adds a linear read-out of the current belief feature over the robot's
+    # (2r + 1)^2 neighbour slots, trained with this weight times the cross-entropy of the
+    # expert's current hop (direct supervision for the encoder). The head (params "hop") is
+    # not used to plan, and exported weight files leave it out (their hop_loss is 0)
+    hop_loss: float = 0.0
 
     def __post_init__(self):
         for name in ("d_model", "enc_heads", "noise_d", "noise_heads", "enc_layers", "noise_layers",
@@ -70,6 +75,8 @@ class ModelConfig(JsonConfig):
             raise DareError(f"ModelConfig.action_dim must be 2 * (2r + 1), got {self.action_dim}")
         if not 0 <= self.dropout < 1 or not 0 <= self.emb_dropout < 1:
             raise DareError("ModelConfig: dropout rates must lie in [0, 1)")
+        if not self.hop_loss >= 0:
+            raise DareError(f"ModelConfig.hop_loss must be 0 or positive, got {self.hop_loss}")
         if not self.coord_scale > 0:
             raise DareError(f"ModelConfig.coord_scale must be positive, got {self.coord_scale}")
         if self.prediction not in ("epsilon", "sample"):

@@ -21,6 +21,7 @@ from dare_jax.core.weights import (
     unflatten,
     write_weights,
 )
+from dare_jax.model.policy import without_hop_head
 
 # EnvConfig fields the policy's inputs depend on: a mismatch makes the weights meaningless
 GRAPH_FIELDS = ("neighbour_radius",)
@@ -49,7 +50,9 @@ def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, h
 def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1,
                   temperature: float = 1.0, hot_after: int = 0) -> Path:
     """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
-    x and y), so the file's model has coord_scale 1 and any reader computes the same function."""
+    x and y), so the file's model has coord_scale 1 and any reader computes the same function.
+    The training-only hop head (``ModelConfig.hop_loss``) is left out."""
+    params, mc = without_hop_head(dict(params), mc)
     tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
     if mc.coord_scale != 1.0:
         import dataclasses

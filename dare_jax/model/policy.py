@@ -30,6 +30,8 @@ class DarePolicy(nn.Module):
     def setup(self):
         self.encoder = GraphEncoder(self.cfg, dtype=self.dtype)
         self.noise = NoiseModel(self.cfg)
+        if self.cfg.hop_loss > 0:  # the training-only read-out of ModelConfig.hop_loss
+            self.hop = nn.Dense(hop_slots(self.cfg))
 
     def encode(self, g: FlatGraph):
         return self.encoder(g).astype(jnp.float32)
@@ -37,10 +39,28 @@ class DarePolicy(nn.Module):
     def predict_noise(self, x, k, cond, train: bool = False):
         return self.noise(x, k, cond, train)
 
+    def hop_logits(self, feats):
+        """Logits [..., (2r + 1)^2] of the robot's neighbour slots from belief features [..., d]."""
+        return self.hop(feats)
+
     def __call__(self, g: FlatGraph, x, k, train: bool = False):
         feats = self.encode(g)
         cond = feats.reshape(-1, self.cfg.obs_horizon, feats.shape[-1])
+        if self.cfg.hop_loss > 0:  # touched so that ``init`` creates the head
+            self.hop_logits(cond[:, -1])
         return self.predict_noise(x, k, cond, train)
+
+
+def hop_slots(cfg: ModelConfig) -> int:
+    """The robot's neighbour slots, (2r + 1)^2, of a model whose actions are 2 (2r + 1) values."""
+    return (cfg.action_dim // 2) ** 2
+
+
+def without_hop_head(params: dict, mc: ModelConfig) -> tuple[dict, ModelConfig]:
+    """The planning model of ``params``: the ``hop_loss`` read-out (training only) left out."""
+    import dataclasses
+
+    return {k: v for k, v in params.items() if k != "hop"}, dataclasses.replace(mc, hop_loss=0.0)
 
 
 def decode_hops(x: jax.Array, r: int) -> jax.Array:
@@ -96,8 +116,11 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
     """``params`` of config ``have`` as a model of config ``want``, which may only have more
     encoder and/or noise-model layers. The new layers are appended after the last trained
     one with ``fresh``'s weights and their residual outputs zeroed, so each starts as the
-    identity and the grown model computes exactly what ``params`` did (tested)."""
-    diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v}
+    identity and the grown model computes exactly what ``params`` did (tested). ``want``
+    may also differ in ``hop_loss``: a missing hop head starts from ``fresh``'s."""
+    diff = {k for k, v in have.to_dict().items() if want.to_dict()[k] != v} - {"hop_loss"}
+    # the training-only hop head (ModelConfig.hop_loss) is kept, dropped, or added fresh
+    params = {k: v for k, v in params.items() if k != "hop" or want.hop_loss > 0}
     if diff - set(_GROWABLE.values()) or any(getattr(want, f) < getattr(have, f) for f in _GROWABLE.values()):
         raise DareError("can only grow a model by adding encoder / noise-model layers, not by "
                         + ", ".join(f"{k}: {getattr(have, k)} -> {getattr(want, k)}" for k in sorted(diff)))
@@ -116,6 +139,9 @@ def grow_params(params: dict, fresh: dict, have: ModelConfig, want: ModelConfig)
                                 f"the model wants {np.shape(ref)}")
             leaf = jnp.asarray(flat_p[path], ref.dtype)
         else:
+            if keys[0] == "hop":
+                out.append(ref)
+                continue
             sub = "/".join(keys[2:-1])
             if keys[0] not in _GROWABLE or not keys[1].startswith("layer") or not (
                     int(keys[1][5:]) >= getattr(have, _GROWABLE[keys[0]])):

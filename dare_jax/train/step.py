@@ -87,7 +87,9 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
                     dtype=jnp.float32, draws: int = 1):
     """Loss of each sample of one pack: actions [b, Tp, A], sample_keys [b]. ``draws`` > 1:
     the mean over that many (diffusion step, noise) pairs per sample, one encoding shared
-    (``TrainConfig.diffusion_batch``); 1 draws exactly as before the option existed."""
+    (``TrainConfig.diffusion_batch``); 1 draws exactly as before the option existed. With
+    ``mc.hop_loss`` > 0, plus that weight times the cross-entropy of the hop head's logits
+    (from the current observation's feature) for the expert's current hop."""
     model = DarePolicy(mc, dtype)
     ac = jnp.asarray(cosine_schedule(mc.diffusion_steps)["alphas_cumprod"])
     feats = model.apply({"params": params}, pack, method=DarePolicy.encode)
@@ -105,7 +107,12 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
                            method=DarePolicy.predict_noise).reshape(x.shape)
         return jnp.mean((pred - (a if mc.prediction == "sample" else eps)) ** 2)
 
-    return jax.vmap(one)(actions, cond, sample_keys)
+    losses = jax.vmap(one)(actions, cond, sample_keys)
+    if mc.hop_loss > 0:
+        logits = model.apply({"params": params}, cond[:, -1], method=DarePolicy.hop_logits)
+        hop = decode_hops(actions[:, mc.obs_horizon - 1], (mc.action_dim // 2 - 1) // 2)
+        losses = losses + mc.hop_loss * optax.softmax_cross_entropy_with_integer_labels(logits, hop)
+    return losses
 
 
 def batch_loss(mc: ModelConfig, params, packs: FlatGraph, actions, key, train: bool = True, dtype=jnp.float32,
