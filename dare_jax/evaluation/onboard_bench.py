@@ -67,33 +67,20 @@ def guidepost_hop(graph) -> int | None:
 
 # fresh weights time the student the shipped recipe makes at that size: one DDIM step, a
 # quarter of the preset's noise-model layers and half of its encoder layers (the shipped
-# `cpu` student keeps 1 of 4 and 2 of 4)
-FRESH_STUDENT_SHARE = 4
-FRESH_STUDENT_ENCODER_SHARE = 2
+# `cpu` student keeps 1 of 4 and 2 of 4); ModelConfig field -> the share's denominator
+FRESH_STUDENT_SHARE = {"noise_layers": 4, "enc_layers": 2}
 
 
-def preset_layers(config: str) -> int:
-    """The ``config`` preset's noise-model layers."""
+def preset_layers(config: str, field: str) -> int:
+    """The ``config`` preset's layers of ``field`` ("noise_layers" or "enc_layers")."""
     from dare_jax.core.model_config import preset
 
-    return preset(config)[0].noise_layers
+    return getattr(preset(config)[0], field)
 
 
-def fresh_student_layers(config: str) -> int:
-    """Noise-model layers of the fresh student ``bench_onboard`` times by default."""
-    return max(1, preset_layers(config) // FRESH_STUDENT_SHARE)
-
-
-def preset_encoder_layers(config: str) -> int:
-    """The ``config`` preset's encoder layers."""
-    from dare_jax.core.model_config import preset
-
-    return preset(config)[0].enc_layers
-
-
-def fresh_student_encoder_layers(config: str) -> int:
-    """Encoder layers of the fresh student ``bench_onboard`` times by default."""
-    return max(1, preset_encoder_layers(config) // FRESH_STUDENT_ENCODER_SHARE)
+def fresh_student_layers(config: str, field: str) -> int:
+    """Layers of ``field`` of the fresh student ``bench_onboard`` times by default."""
+    return max(1, preset_layers(config, field) // FRESH_STUDENT_SHARE[field])
 
 
 # ms a call the onboard planner should stay under, one thread, per preset (the paper's
@@ -131,8 +118,8 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
     teacher on the same frames: ``teacher``'s file at its own steps, or (None) the same
     weights at ``teacher_steps``, which times a teacher of the same size. Fresh weights time
     a student with ``noise_layers`` of the preset's noise-model layers and ``encoder_layers``
-    of its encoder layers (None: a quarter and a half, ``fresh_student_layers`` and
-    ``fresh_student_encoder_layers``, as the shipped student) against the full preset at
+    of its encoder layers (None: a quarter and a half, ``fresh_student_layers``, as the
+    shipped student) against the full preset at
     ``teacher_steps``. ``votes`` None: the file's."""
     import functools
 
@@ -158,10 +145,11 @@ def bench_onboard(weights: str | None = None, config: str = "paper", map: str | 
         if weights is None and teacher is None:
             path, slow_path = _fresh_weights(
                 config, cfg, Path(tmp), seed,
-                noise_layers if noise_layers is not None else fresh_student_layers(config),
-                encoder_layers if encoder_layers is not None else fresh_student_encoder_layers(config))
+                noise_layers if noise_layers is not None else fresh_student_layers(config, "noise_layers"),
+                encoder_layers if encoder_layers is not None else fresh_student_layers(config, "enc_layers"))
         elif weights is None:  # all its layers
-            path = _fresh_weights(config, cfg, Path(tmp), seed, preset_layers(config), preset_encoder_layers(config))[0]
+            path = _fresh_weights(config, cfg, Path(tmp), seed, preset_layers(config, "noise_layers"),
+                                  preset_layers(config, "enc_layers"))[0]
         t = time.perf_counter()
         planner = OnboardPlanner.from_file(path, ddim_steps=ddim_steps or (None if weights else 1), seed=seed,
                                            votes=votes)
