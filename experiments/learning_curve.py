@@ -125,6 +125,8 @@ def main(argv=None) -> None:
                  f"noise d {m['noise_d']})")
         if r["diffusion_batch"] > 1:
             label += f", {r['diffusion_batch']} noise draws a sample"
+        if m.get("hop_loss", 0) > 0:
+            label += f", hop cross-entropy x {m['hop_loss']:g}"
         line, = ax.plot(xs, ys, "-", label=label)
         for p, x, y in zip(r["points"], xs, ys):
             if y is None:  # no episode finished: a cross at the top edge

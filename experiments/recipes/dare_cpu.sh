@@ -12,7 +12,7 @@
 # time to FOLDER/times.tsv; the last line printed is their total.
 #
 # The settings are those the studies in docs/experiments measured (diffusion-batch.md,
-# dagger.md, distillation.md). The corpora leave out the first 200 train maps: the stand-ins
+# hop-loss.md, dagger.md, distillation.md). The corpora leave out the first 200 train maps: the stand-ins
 # (maps 1-100) and the tuning maps (101-200) stay unseen.
 #
 # Environment: DARE_MAPS_DIR the folder of the authors' maps (default
@@ -62,12 +62,14 @@ fi
 # the sampler the shipped files plan with: the majority hop of 5 samples, initial noise x 0.5,
 # temperature 1 from a node's 3rd visit
 SAMPLER="--votes 5 --temperature 0.5 --hot-after 3"
-TRAIN_SET="prediction=sample augment=true diffusion_batch=4"
+# plus a cross-entropy on the expert's current hop from the encoder's belief feature (hop-loss.md)
+TRAIN_SET="prediction=sample augment=true diffusion_batch=4 hop_loss=0.1"
 
 # 1. the ground-truth corpus: 2400 episodes on train maps 201-4000, random starts
 step corpus demos --maps "$M" --skip-maps 200 --episodes $EPISODES --seed 0 --max-steps 256 --workers $WORKERS \
     --out "$R/corpora/expert"
-# 2. behaviour cloning from scratch: 16000 steps of 64 samples, four diffusion draws a sample
+# 2. behaviour cloning from scratch: 16000 steps of 64 samples, four diffusion draws a sample,
+#    the hop head's cross-entropy at weight 0.1
 step bc train --data "$R/corpora/expert" --out "$R/runs/bc" --config $CONFIG --seed 0 --steps $BC_STEPS \
     --rollout-every $BC_CHECKS --resume --set $TRAIN_SET
 step bc-export export "$R/runs/bc" --out "$R/weights/bc.npz" --which latest $SAMPLER
