@@ -32,6 +32,9 @@ if [[ -z $DRY ]]; then
     mkdir -p "$R/done" "$R/weights"
 fi
 
+# a stop signal waits for the running command (which saves and exits), so its row is written
+trap 'echo "recipe: stop signal; the running step records its time and stops" >&2' TERM HUP INT
+
 # step NAME ARGS...: `dare-jax ARGS...` once; a rerun skips it when FOLDER/done/NAME exists.
 step() {
     local name=$1 t0=$SECONDS
