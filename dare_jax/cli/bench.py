@@ -160,15 +160,17 @@ def onboard(weights: str | None = None, config: str = "paper",
 
 
 def train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None, seed: int = 0,
-          diffusion_batch: int = 1, json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+          diffusion_batch: int = 1, hop_loss: float = 0.0,
+          json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """Samples/s of the full train step (forward, backward, AdamW, EMA) on this machine.
 
     Args:
         diffusion_batch: noise draws per encoded sample (``TrainConfig.diffusion_batch``).
+        hop_loss: weight of the hop head's cross-entropy (``ModelConfig.hop_loss``; 0: no head).
     """
     from dare_jax.train.bench import bench_train as run
 
-    emit(run(config, batch, steps, data, seed, diffusion_batch), json_out)
+    emit(run(config, batch, steps, data, seed, diffusion_batch, hop_loss), json_out)
 
 
 def infer(config: str = "paper", batch: tuple[int, ...] = (1, 256), ddim_steps: int = 10, seed: int = 0,

@@ -69,7 +69,7 @@ RANGES: dict[str, Range] = {
     # training
     "steps": COUNT, "stop_at": COUNT, "rollout_every": OFFSET, "lr": Range(0.0, 10.0, open_lo=True),
     "takeover_max": Range(1, MAX_STEPS), "noise_layers": Range(1, 1000), "encoder_layers": Range(1, 1000),
-    "diffusion_batch": Range(1, 1000),
+    "diffusion_batch": Range(1, 1000), "hop_loss": Range(0.0, 1000.0),
     # the DARE sampler
     "ddim_steps": Range(1, 1000), "teacher_steps": Range(1, 1000), "votes": Range(1, 1000), "temperature": Range(0.0, 100.0),
     "hot_after": Range(0, INT32_MAX),

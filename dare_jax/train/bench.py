@@ -36,8 +36,9 @@ def _reader(data: str | None, cfg: EnvConfig, tmp: Path) -> CorpusReader:
 
 
 def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None,
-                seed: int = 0, diffusion_batch: int = 1) -> dict:
+                seed: int = 0, diffusion_batch: int = 1, hop_loss: float = 0.0) -> dict:
     mc, tc = preset(config)
+    mc = dataclasses.replace(mc, hop_loss=hop_loss)
     tc = dataclasses.replace(tc, batch_size=batch, diffusion_batch=diffusion_batch)
     with tempfile.TemporaryDirectory() as tmp:
         reader = _reader(data, EnvConfig(), Path(tmp))
@@ -67,7 +68,7 @@ def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: st
     dt = (time.perf_counter() - t) / steps
     nodes = float(np.mean([b["node_mask"].sum(-1).mean() for b in raw]))
     return {"bench": "train", "config": config, "params": count_params(jax.tree_util.tree_map(lambda x: x[0], states.params)),
-            "batch": batch, "diffusion_batch": diffusion_batch, "devices": n_dev,
+            "batch": batch, "diffusion_batch": diffusion_batch, "hop_loss": hop_loss, "devices": n_dev,
             "device_kind": jax.devices()[0].device_kind,
             "mean_nodes_per_graph": round(nodes, 1), "capacity_rows": cap,
             "s_per_step": round(dt, 4), "samples_per_s": round(batch / dt, 2), "first_step_s": round(compile_s, 1),
