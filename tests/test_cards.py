@@ -24,8 +24,11 @@ def _corpus(path: Path, meta: dict) -> Path:
     return path
 
 
-def _run(tmp_path: Path, corpus: Path, records: list[dict]) -> Path:
+def _run(tmp_path: Path, corpus: Path, records: list[dict], **model) -> Path:
+    import dataclasses
+
     mc, tc = preset("test")
+    mc = dataclasses.replace(mc, **model)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"preset": "test", "model": mc.to_dict(), "train": tc.to_dict(),
@@ -72,3 +75,14 @@ def test_has_validation_reads_the_log(tmp_path):
     with open(run / "metrics.jsonl", "a") as f:
         f.write(json.dumps({"kind": "val", "step": 4, "val_loss": 0.25, "time": 2001.0}) + "\n")
     assert has_validation(run)
+
+
+def test_card_says_when_the_losses_include_the_hop_head(tmp_path):
+    corpus = _corpus(tmp_path / "corpus", DEMOS_META)
+    run = _run(tmp_path, corpus, [{"kind": "train", "step": 2, "loss": 0.5},
+                                  {"kind": "val", "step": 2, "val_loss": 0.75, "val_hop_acc": 0.25}], hop_loss=0.1)
+    meta = {"step": 2, "ema": True, "which": "latest", "votes": 1, "temperature": 1.0, "hot_after": 0}
+    card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", meta).read_text()
+    assert "| validation loss (EMA, with the hop head's cross-entropy x 0.1) | 0.7500 at step 2 |" in card
+    assert "| last train loss (with the hop head's cross-entropy x 0.1) | 0.5000 |" in card
+    assert "hop_loss=0.1" in card  # the reproduce line trains with it

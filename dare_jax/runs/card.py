@@ -196,6 +196,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
     info = corpus_info([Path(p) for p in cfg["data"]])
     t = training_time(run)
     mc, tc = cfg["model"], cfg["train"]
+    # the losses of a run with the hop head include its cross-entropy (the file leaves the head out)
+    hop = f"with the hop head's cross-entropy x {mc['hop_loss']:g}" if mc.get("hop_loss", 0) > 0 else ""
     lines = [
         f"# DARE weights: `{weights.name}`", "",
         f"Exported from `{run}` at step {meta['step']} ({'EMA' if meta['ema'] else 'raw'} weights, "
@@ -218,11 +220,11 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         *([f"| distilled from | {_distilled_note(cfg)} |"] if cfg.get("teacher") else []),
         f"| hardware | {jax.devices()[0].device_kind}: {_cpu()}, {os.cpu_count()} cores |",
         f"| wall time | {t['wall_s'] / 3600:.2f} h over {t['sessions']} session(s) |",
-        f"| validation loss (EMA) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"
+        f"| validation loss (EMA{', ' + hop if hop else ''}) | {_fmt(vals[-1].get('val_loss'), '.4f')} at step {vals[-1]['step']} |"
         if vals else "| validation loss | - (no validation split) |",
         f"| open-loop hop accuracy (val, EMA) | {vals[-1]['val_hop_acc']:.1%} (the sampled hop is the expert's) |"
         if vals and vals[-1].get("val_hop_acc") is not None else "| open-loop hop accuracy | - |",
-        f"| last train loss | {_fmt(train_recs[-1].get('loss'), '.4f')} |" if train_recs else "| last train loss | - |",
+        f"| last train loss{' (' + hop + ')' if hop else ''} | {_fmt(train_recs[-1].get('loss'), '.4f')} |" if train_recs else "| last train loss | - |",
     ]
     if rolls:
         r = rolls[-1]
