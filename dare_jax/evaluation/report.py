@@ -36,13 +36,17 @@ def n_capped(r: dict) -> int:
     return int(r.get("capped", sum(not e["success"] for e in r.get("episodes", []))))
 
 
+def _after_skip(cfg: dict) -> str:
+    """The words that name a run's left-out first maps (``--skip-maps N``): empty when none."""
+    return f" after its first {cfg['skip_maps']}" if cfg.get("skip_maps") else ""
+
+
 def markdown_table(results: dict, versus: str | None = None) -> str:
     p = results["planners"]
     opt = p.get("optimal", {}).get("mean_m")
     versus, comp = comparisons(results, versus)
     cfg = results["config"]
-    after = f" after its first {cfg['skip_maps']}" if cfg.get("skip_maps") else ""
-    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps{after}), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
+    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps{_after_skip(cfg)}), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
     head = "| planner | distance (m) | success | steps | gap to optimal | paper (m) |"
     sep = "|---|---|---|---|---|---|"
     if versus:
@@ -95,9 +99,8 @@ def bar_chart(results: dict, path: Path) -> None:
                         textcoords="offset points", ha="center", fontsize=7, color="#b03030")
     ax.set_xticks(x, names)
     ax.set_ylabel("travel distance to finish (m)")
-    skip = results["config"].get("skip_maps", 0)
     ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}"
-                 f"{f' after its first {skip}' if skip else ''}, step cap {results['config']['max_steps']}", fontsize=9)
+                 f"{_after_skip(results['config'])}, step cap {results['config']['max_steps']}", fontsize=9)
     ax.legend(fontsize=8)
     rate = [100 * p[n]["success_rate"] for n in names]
     ax_s.bar(x, rate, 0.6, color=["#3b6fb6" if r == 100 else "#b03030" for r in rate])

@@ -6,6 +6,7 @@ belief features [G, d], ``predict_noise`` runs the noise model.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -51,15 +52,18 @@ class DarePolicy(nn.Module):
         return self.predict_noise(x, k, cond, train)
 
 
+def hop_radius(cfg: ModelConfig) -> int:
+    """The neighbour radius r of a model whose actions are 2 (2r + 1) values."""
+    return (cfg.action_dim // 2 - 1) // 2
+
+
 def hop_slots(cfg: ModelConfig) -> int:
-    """The robot's neighbour slots, (2r + 1)^2, of a model whose actions are 2 (2r + 1) values."""
-    return (cfg.action_dim // 2) ** 2
+    """The robot's neighbour slots, (2r + 1)^2."""
+    return (2 * hop_radius(cfg) + 1) ** 2
 
 
 def without_hop_head(params: dict, mc: ModelConfig) -> tuple[dict, ModelConfig]:
     """The planning model of ``params``: the ``hop_loss`` read-out (training only) left out."""
-    import dataclasses
-
     return {k: v for k, v in params.items() if k != "hop"}, dataclasses.replace(mc, hop_loss=0.0)
 
 

@@ -34,7 +34,7 @@ from dare_jax.core.model_config import ModelConfig, TrainConfig
 from dare_jax.core.schedule import cosine_schedule
 from dare_jax.model.diffusion import as_epsilon, ddim_sample
 from dare_jax.model.graph_batch import FlatGraph
-from dare_jax.model.policy import DarePolicy, decode_hops
+from dare_jax.model.policy import DarePolicy, decode_hops, hop_radius
 
 
 @struct.dataclass
@@ -110,7 +110,7 @@ def per_sample_loss(mc: ModelConfig, params, pack: FlatGraph, actions, sample_ke
     losses = jax.vmap(one)(actions, cond, sample_keys)
     if mc.hop_loss > 0:
         logits = model.apply({"params": params}, cond[:, -1], method=DarePolicy.hop_logits)
-        hop = decode_hops(actions[:, mc.obs_horizon - 1], (mc.action_dim // 2 - 1) // 2)
+        hop = decode_hops(actions[:, mc.obs_horizon - 1], hop_radius(mc))
         losses = losses + mc.hop_loss * optax.softmax_cross_entropy_with_integer_labels(logits, hop)
     return losses
 
@@ -254,7 +254,7 @@ def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
     """Per predicted token float[Tp]: the fraction of samples (D packs [D, ...], actions
     [D, b, Tp, A]) whose DDIM-sampled hop is the expert's."""
     model = DarePolicy(mc)
-    radius = (mc.action_dim // 2 - 1) // 2
+    radius = hop_radius(mc)
     d, b = actions.shape[:2]
 
     def one(g, a, k):

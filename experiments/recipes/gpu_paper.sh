@@ -46,6 +46,7 @@ if [[ -n ${GPU_SMOKE:-} ]]; then
 fi
 # the settings of the `cpu` recipe's behaviour cloning (dare_cpu.sh) and the shipped sampler
 TRAIN_SET="prediction=sample augment=true diffusion_batch=4 hop_loss=0.1"
+BENCH_SET="--diffusion-batch 4 --hop-loss 0.1"  # the same draws and head, for `bench train`
 SAMPLER="--votes 5 --temperature 0.5 --hot-after 3"
 WHEELS="tyro docstring-parser typeguard"  # the dependencies a JAX GPU image usually lacks
 
@@ -101,9 +102,9 @@ run)
     # throughput of the full train step at this batch, compile excluded
     if [[ -n ${GPU_DRY_RUN:-} ]]; then
         sps=${GPU_SPS:-1000}
-        dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS --diffusion-batch 4 --hop-loss 0.1 --seed "$SEED" --json
+        dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS $BENCH_SET --seed "$SEED" --json
     else
-        dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS --diffusion-batch 4 --hop-loss 0.1 --seed "$SEED" --json \
+        dare bench train --config $CONFIG --batch "$BATCH" --steps $BENCH_STEPS $BENCH_SET --seed "$SEED" --json \
             > "$work/bench_train.json"
         sps=$("$PY" -c "import json, sys; print(json.load(open(sys.argv[1]))['samples_per_s'])" "$work/bench_train.json")
     fi
