@@ -86,3 +86,7 @@ def test_card_says_when_the_losses_include_the_hop_head(tmp_path):
     assert "| validation loss (EMA, with the hop head's cross-entropy x 0.1) | 0.7500 at step 2 |" in card
     assert "| last train loss (with the hop head's cross-entropy x 0.1) | 0.5000 |" in card
     assert "hop_loss=0.1" in card  # the reproduce line trains with it
+    # planning with the head: the sampler line and the export line say so
+    card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", {**meta, "votes": 5, "pick": "head"}).read_text()
+    assert "of 5 samples per plan the hop the hop head scores highest (not in the paper)" in card
+    assert "--votes 5 --pick head" in card and "majority" not in card

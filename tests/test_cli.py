@@ -529,3 +529,13 @@ def test_gpu_recipe_parses_and_exports_its_own_run(monkeypatch, capsys, smoke):
                        (["unpack", "nowhere", "w.npz"], "no paper.npz.part-")):
         r = subprocess.run(["bash", str(GPU_RECIPE), *args], capture_output=True, text=True, env=env)
         assert r.returncode != 0 and says in r.stderr, (args, r.stderr)
+
+
+def test_pick_head_with_weights_without_a_hop_head_is_one_line(capsys, tmp_path):
+    """``--pick head`` on a file trained without the hop head (the shipped one) stops with one line."""
+    rc, out, err = run(capsys, "evaluate", "--planners", "dare", "--pick", "head", "--limit", "1",
+                       "--out", str(tmp_path / "eval"))
+    lines = err.strip().splitlines()
+    assert rc == 1 and lines == ["dare-jax: error: pick 'head' needs weights with a hop head, and these have none "
+                                 "(train with --set hop_loss=W, or pick 'majority')"], err
+    assert not (tmp_path / "eval").exists()

@@ -62,6 +62,16 @@ def weights(tmp_path_factory):
     return path, params, M.Policy(unflatten(arrays), MC, manifest["schedule"]["alphas_cumprod"])
 
 
+@pytest.fixture(scope="module")
+def head_weights(tmp_path_factory):
+    """Weights of a model with the hop head (``ModelConfig.hop_loss``), as ``weights``."""
+    mc = dataclasses.replace(MC, hop_loss=0.1)
+    params = make_params(mc, TINY)
+    path = export_params(params, mc, TINY, tmp_path_factory.mktemp("onboard") / "head.npz")
+    arrays, manifest = read_weights(path)
+    return path, params, M.Policy(unflatten(arrays), mc, manifest["schedule"]["alphas_cumprod"])
+
+
 def settings_of(cfg: EnvConfig) -> GraphSettings:
     return GraphSettings(node_cells=cfg.node_cells, cell_size=cfg.cell_size, utility_cells=cfg.utility_cells,
                          voxel_cells=cfg.voxel_cells, min_utility=cfg.min_utility,
@@ -320,30 +330,33 @@ def test_line_of_sight_table_matches_a_walk_of_each_segment():
 
 # ---- the planner ----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("votes,temperature,hot_after", [(1, 1.0, 0), (3, 0.5, 0), (1, 0.0, 2)])
-def test_planner_matches_jax_dare_planner(weights, votes, temperature, hot_after):
+@pytest.mark.parametrize("votes,temperature,hot_after,pick", [(1, 1.0, 0, "majority"), (3, 0.5, 0, "majority"),
+                                                             (1, 0.0, 2, "majority"), (5, 1.0, 0, "head")])
+def test_planner_matches_jax_dare_planner(weights, head_weights, votes, temperature, hot_after, pick):
     """Same noise as the JAX planner's key stream -> the same hop, step after step (with
-    ``votes`` samples per plan, the same majority and the same path; with a temperature,
-    the same scaled initial noise, and temperature 1 on the same revisits)."""
+    ``votes`` samples per plan, the same majority, or the same choice of the hop head, and
+    the same path; with a temperature, the same scaled initial noise, and temperature 1 on
+    the same revisits)."""
     from dare_jax.model.planner import make_dare
 
-    path, params, _ = weights
+    path, params, policy = head_weights if pick == "head" else weights
+    mc = policy.mc
     cfg = TINY
     free, start = tiny_maps(2, 0)
     reset, step = env_fns(cfg)
-    dare = make_dare(MC, cfg, votes=votes, temperature=temperature, hot_after=hot_after)
+    dare = make_dare(mc, cfg, votes=votes, temperature=temperature, hot_after=hot_after, pick=pick)
     act = jax.jit(dare.act)
     state = reset(jax.random.key(1), jnp.asarray(free[0]), jnp.asarray(start[0], jnp.int32))
     ps = dare.init(jax.random.key(5), state, params)
     planner = OnboardPlanner.from_file(path, seed=0, max_frontiers=cfg.max_frontiers, votes=votes,
-                                       temperature=temperature, hot_after=hot_after)
+                                       temperature=temperature, hot_after=hot_after, pick=pick)
     res = cfg.cell_size
     origin = -np.asarray(start[0], np.float64) * res
-    fallbacks = 0
+    fallbacks = head_not_majority = 0
     for t in range(6):
         _, k_s = jax.random.split(ps.key)
         k0, _ = jax.random.split(k_s)
-        shape = (votes, MC.pred_horizon, MC.action_dim)
+        shape = (votes, mc.pred_horizon, mc.action_dim)
         if temperature == 1.0:
             noise = np.asarray(jax.random.normal(k0, shape, jnp.float32))
         else:  # model.planner: x_T = temperature * N(0, I) from its own fold of the key (both scale it)
@@ -357,14 +370,20 @@ def test_planner_matches_jax_dare_planner(weights, votes, temperature, hot_after
         assert got_slot == int(target), f"step {t}"
         plan = np.asarray(plan)
         ok = plan >= 0
-        jcells = np.asarray(state.graph.cells)[plan[ok][: MC.pred_horizon]]
+        jcells = np.asarray(state.graph.cells)[plan[ok][: mc.pred_horizon]]
         np.testing.assert_array_equal(cells[: jcells.shape[0]], jcells)
         fallbacks += planner.last["fallback"]
+        if pick == "head":  # the driven hop is the samples' hop the head scores highest
+            ks = planner.last["sample_hops"]
+            logits = planner.policy.hop_logits(planner.last["belief_feature"])
+            assert logits[planner.last["hops"][0]] == max(logits[k] for k in ks)
+            head_not_majority += max(ks, key=ks.count) != planner.last["hops"][0]
         state, accepted = step(state, target)
         assert bool(accepted)
     assert fallbacks == int(ps.fallbacks)
     assert sorted(planner.visits.values()) == sorted(v for v in np.asarray(ps.visits).tolist() if v)
     assert not hot_after or max(planner.visits.values()) >= hot_after  # the hot branch ran
+    assert pick != "head" or head_not_majority  # the head overruled the majority at least once
 
 
 def sim_grid(free, start, cfg, steps=0):

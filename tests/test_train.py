@@ -616,10 +616,11 @@ def test_diffusion_batch_trains_several_noise_draws_on_one_encoding(tiny_corpus,
         TrainConfig(diffusion_batch=2, teacher_steps=10)
 
 
-def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_leaves_out(tiny_corpus, init_ema, tmp_path):
+def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_keeps(tiny_corpus, init_ema, tmp_path):
     """``hop_loss`` w: a sample's loss is the diffusion loss plus w times the cross-entropy of
-    a linear head on its current belief feature for the expert's current hop; the head is
-    added fresh by ``--init`` from a file without it, and exported files leave it out."""
+    a linear head on its current belief feature for the expert's current hop; exported files
+    keep the head, ``--init`` from a file without it adds it fresh, and the planners plan
+    with it (``pick`` "head") only when the file has one."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -659,9 +660,27 @@ def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_leaves_out(tiny_co
     assert ce.min() > 0
     np.testing.assert_allclose(with_ce, base + 0.25 * ce, rtol=1e-5)
 
-    npz = export_params(params, hmc, TINY, tmp_path / "w.npz")
-    fmc, file_params, _ = load_weights(npz, TINY)
-    assert fmc == mc and set(file_params) == {"encoder", "noise"}
+    npz = export_params(params, hmc, TINY, tmp_path / "w.npz", votes=3, pick="head")
+    fmc, file_params, manifest = load_weights(npz, TINY)
+    assert fmc == hmc and set(file_params) == {"encoder", "noise", "hop"} and manifest["schedule"]["pick"] == "head"
+    np.testing.assert_array_equal(file_params["hop"]["kernel"], params["hop"]["kernel"])
+    from dare_jax.model.planner import load_dare
+    from dare_jax.onboard.planner import OnboardPlanner, OnboardWeightsError
+
+    assert "the hop head of 3 samples" in load_dare(str(npz), TINY).description
+    assert "majority of 3" in load_dare(str(npz), TINY, pick="majority").description
+    assert OnboardPlanner.from_file(npz).pick == "head"
+    plain_npz = export_params(init_ema, mc, TINY, tmp_path / "plain.npz")
+    fmc, file_params, manifest = load_weights(plain_npz, TINY)
+    assert fmc == mc and set(file_params) == {"encoder", "noise"} and manifest["schedule"]["pick"] == "majority"
+    with pytest.raises(DareError, match="pick 'head' needs weights with a hop head"):
+        load_dare(str(plain_npz), TINY, pick="head")
+    with pytest.raises(OnboardWeightsError, match="pick 'head' needs weights with a hop head"):
+        OnboardPlanner.from_file(plain_npz, pick="head")
+    with pytest.raises(DareError, match="pick 'head' needs weights with a hop head"):
+        export_params(init_ema, mc, TINY, tmp_path / "bad.npz", pick="head")
+    with pytest.raises(DareError, match="pick must be one of majority, head"):
+        load_dare(str(npz), TINY, pick="best")
     grown = grow_params(file_params, fresh, fmc, hmc)  # --init from the file into a model with the head
     np.testing.assert_array_equal(grown["hop"]["kernel"], fresh["hop"]["kernel"])
     np.testing.assert_array_equal(grown["encoder"]["embed"]["kernel"], file_params["encoder"]["embed"]["kernel"])

@@ -44,7 +44,8 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              max_frontiers: int | None = None, sensor_footprint: int = 1,
              weights: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
              sampler: Literal["ddim", "ddpm"] = "ddim", ddim_steps: int | None = None, votes: int | None = None,
-             temperature: float | None = None, hot_after: int | None = None, skip_maps: int = 0) -> None:
+             temperature: float | None = None, hot_after: int | None = None, skip_maps: int = 0,
+             pick: Literal["majority", "head"] | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     The learned planners ``dare`` and ``ariadne`` run their shipped weights unless
@@ -76,6 +77,8 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
             paper; unset: the file's).
         hot_after: temperature 1 on a node the robot stands on for the N-th time (0 never;
             unset: the file's).
+        pick: DARE's choice among its samples: majority, or head (the hop its hop head scores
+            highest; not in the paper; unset: the file's).
         skip_maps: leave out the first N maps (``--skip-maps 100 --limit 100`` on the DARE
             train maps: the 100 tuning maps after the 100 evaluation stand-ins).
     """
@@ -90,7 +93,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
     if max_frontiers:
         cfg = dataclasses.replace(cfg, max_frontiers=max_frontiers)
     opts = {"dare": {"weights": files.get("dare"), "sampler": sampler, "steps": ddim_steps, "votes": votes,
-                     "temperature": temperature, "hot_after": hot_after},
+                     "temperature": temperature, "hot_after": hot_after, "pick": pick},
             "ariadne": {"weights": files.get("ariadne")}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
         planner_options=opts, skip=skip_maps)

@@ -109,7 +109,8 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
     distill_features=W``, 1 by default), a faster encoder for the robot. A training run in
     every other way (``train``): its folder, checkpoints, logs and closed-loop checks;
     export the student with ``dare-jax export OUT`` (it takes the teacher's votes,
-    temperature and hot-after unless given others).
+    temperature, hot-after and pick unless given others; a teacher's hop head is the
+    student's, untrained).
 
     Args:
         teacher: the teacher's weights (an exported .npz or a RUN folder).
@@ -142,9 +143,9 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
              stop_at=stop_at, rollout_maps=rollout_maps, teacher=teacher)
 
 
-def _sampler_defaults(run_config: dict, votes, temperature, hot_after) -> tuple[int, float, int]:
+def _sampler_defaults(run_config: dict, votes, temperature, hot_after, pick, mc) -> tuple[int, float, int, str]:
     """Export's sampler settings: those given, else a distilled run's teacher's (read from the
-    teacher's file when it is still the one the run learned from), else 1, 1 and 0."""
+    teacher's file when it is still the one the run learned from), else 1, 1, 0 and "majority"."""
     from dare_jax.core.weights import read_weights
     from dare_jax.model.export import checked_sampler
     from dare_jax.train.loop import file_sha256
@@ -154,7 +155,7 @@ def _sampler_defaults(run_config: dict, votes, temperature, hot_after) -> tuple[
     path = Path(tea.get("path", ""))
     if tea and path.is_file() and file_sha256(path) == tea.get("sha256"):
         schedule = read_weights(path)[1].get("schedule")
-    return checked_sampler(schedule, votes, temperature, hot_after)
+    return checked_sampler(schedule, votes, temperature, hot_after, pick, mc)
 
 
 def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
@@ -181,13 +182,16 @@ def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
 
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
            which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None,
-           votes: int | None = None, temperature: float | None = None, hot_after: int | None = None) -> None:
+           votes: int | None = None, temperature: float | None = None, hot_after: int | None = None,
+           pick: Literal["majority", "head"] | None = None) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
     ``--votes V`` records the planners' default for the file: sample V hop sequences per
     plan and execute the majority's hop (``evaluate``, ``demo`` and the onboard planner);
-    ``--temperature T`` their scale of DDIM's initial noise (1 as trained) and ``--hot-after
-    N`` the visit of a node from which they sample at temperature 1 (0 never).
+    ``--temperature T`` their scale of DDIM's initial noise (1 as trained), ``--hot-after
+    N`` the visit of a node from which they sample at temperature 1 (0 never), and ``--pick
+    head`` has them execute instead the samples' hop the hop head scores highest (a model
+    trained with ``--set hop_loss=W``; the file keeps its head).
 
     Also writes a model card beside it (OUT with .md: corpus, config, steps, samples seen,
     hardware, wall time, validation loss, the commands; ``--eval-results results.json``
@@ -207,6 +211,8 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
             teacher's).
         hot_after: the planners' default visit from which a node is sampled at temperature 1
             (unset: 0, or the teacher's).
+        pick: the planners' default choice among the samples: majority (the hop most choose)
+            or head (the one the hop head scores highest) (unset: majority, or the teacher's).
     """
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import read_run_config
@@ -216,13 +222,14 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     if info.get("which_note"):
         print(f"dare-jax: export --which {which}: {info['which_note']}", file=sys.stderr)
     _, tc, cfg, raw = read_run_config(run)
-    votes, temperature, hot_after = _sampler_defaults(raw, votes, temperature, hot_after)
+    votes, temperature, hot_after, pick = _sampler_defaults(raw, votes, temperature, hot_after, pick, mc)
     meta = {"run": str(run), "step": info["step"], "ema": ema, "which": info["which"],
             **({"which_note": info["which_note"]} if info.get("which_note") else {}),
             "samples_seen": info["step"] * tc.batch_size, "preset": raw.get("preset"),
             "data": raw.get("data"), "metrics": info.get("metrics"), "votes": votes,
-            "temperature": temperature, "hot_after": hot_after}
-    path = export_params(params, mc, cfg, out, meta, votes=votes, temperature=temperature, hot_after=hot_after)
+            "temperature": temperature, "hot_after": hot_after, "pick": pick}
+    path = export_params(params, mc, cfg, out, meta, votes=votes, temperature=temperature, hot_after=hot_after,
+                         pick=pick)
     if card:
         from dare_jax.runs.card import write_card
 

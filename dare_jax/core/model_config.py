@@ -58,10 +58,10 @@ class ModelConfig(JsonConfig):
     # by this before its embedding: the same function class (export folds it into the
     # embedding), but directions become visible to the optimiser from the first steps
     coord_scale: float = 1.0
-    # training only: > 0 adds a linear read-out of the current belief feature over the robot's
-    # (2r + 1)^2 neighbour slots, trained with this weight times the cross-entropy of the
-    # expert's current hop (direct supervision for the encoder). The head (params "hop") is
-    # not used to plan, and exported weight files leave it out (their hop_loss is 0)
+    # > 0 adds a linear read-out of the current belief feature over the robot's (2r + 1)^2
+    # neighbour slots, trained with this weight times the cross-entropy of the expert's current
+    # hop (direct supervision for the encoder). Exported files keep the head (params "hop");
+    # the planners use it only with the sampler setting pick "head" (core.weights.PICKS)
     hop_loss: float = 0.0
 
     def __post_init__(self):

@@ -8,7 +8,7 @@ and ``__manifest__``: the UTF-8 JSON manifest as a uint8 array::
     model           ModelConfig fields
     graph           the EnvConfig the policy was trained on (cell size, node resolution, ...)
     schedule        {"kind": "squaredcos_cap_v2", "steps": K, "alphas_cumprod": [...], "ddim_steps",
-                    and the planners' defaults "votes", "temperature", "hot_after"}
+                    and the planners' defaults "votes", "temperature", "hot_after", "pick"}
     actions         how the 10 values decode to a hop (``core.actions.action_decoding``)
     checksum        sha256 over the arrays (name, dtype, shape, bytes; names sorted)
     meta            free-form: run, step, samples seen, validation loss, ...
@@ -38,14 +38,24 @@ class WeightsError(ValueError):
 
 
 class SamplerError(ValueError):
-    """A sampler setting (votes, temperature, hot_after) out of range."""
+    """A sampler setting (votes, temperature, hot_after, pick) out of range."""
 
 
-def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_after=None) -> tuple[int, float, int]:
-    """The planners' sampler settings (votes, temperature, hot_after): each value given, else
-    the weight file's ``schedule`` default (1, 1.0 and 0 for files written before it and for
-    none), checked; ``SamplerError`` names a bad one. Shared by the JAX and onboard planners."""
+# how a planner picks the hop it executes among its ``votes`` samples: the hop most samples
+# choose, or the sample's hop that the model's hop head (``ModelConfig.hop_loss``) scores highest
+PICKS = ("majority", "head")
+
+
+def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_after=None,
+                     pick=None) -> tuple[int, float, int, str]:
+    """The planners' sampler settings (votes, temperature, hot_after, pick): each value given,
+    else the weight file's ``schedule`` default (1, 1.0, 0 and "majority" for files written
+    before it and for none), checked; ``SamplerError`` names a bad one. Shared by the JAX and
+    onboard planners."""
     schedule = schedule or {}
+    pick = schedule.get("pick", "majority") if pick is None else pick
+    if pick not in PICKS:
+        raise SamplerError(f"pick must be one of {', '.join(PICKS)}, got {pick!r}")
     votes = schedule.get("votes", 1) if votes is None else votes
     temperature = schedule.get("temperature", 1.0) if temperature is None else temperature
     hot_after = schedule.get("hot_after", 0) if hot_after is None else hot_after
@@ -59,7 +69,7 @@ def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_af
         raise SamplerError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), got {t}")
     if int(hot_after) < 0:
         raise SamplerError(f"hot_after must be >= 0 (0: never), got {hot_after}")
-    return int(votes), t, int(hot_after)
+    return int(votes), t, int(hot_after), str(pick)
 
 
 def ordinal(n: int) -> str:

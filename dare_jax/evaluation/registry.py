@@ -24,12 +24,12 @@ def available() -> list[str]:
 
 
 def _dare(cfg: EnvConfig, weights=None, sampler="ddim", steps=None, votes=None, temperature=None,
-          hot_after=None, **_) -> Planner:
+          hot_after=None, pick=None, **_) -> Planner:
     weights = weights or shipped_weights("dare")
     from dare_jax.model.planner import load_dare
     from dare_jax.train.weights import load_weights
 
-    return load_dare(weights, cfg, sampler, steps, votes, temperature, hot_after, load=load_weights)
+    return load_dare(weights, cfg, sampler, steps, votes, temperature, hot_after, load=load_weights, pick=pick)
 
 
 def _ariadne(cfg: EnvConfig, weights=None, **_) -> Planner:

@@ -21,38 +21,45 @@ from dare_jax.core.weights import (
     unflatten,
     write_weights,
 )
-from dare_jax.model.policy import without_hop_head
 
 # EnvConfig fields the policy's inputs depend on: a mismatch makes the weights meaningless
 GRAPH_FIELDS = ("neighbour_radius",)
 
 
-def checked_sampler(schedule: dict | None = None, votes=None, temperature=None, hot_after=None) -> tuple[int, float, int]:
-    """``core.weights.sampler_settings`` with a DareError naming the bad setting."""
+def checked_sampler(schedule: dict | None = None, votes=None, temperature=None, hot_after=None,
+                    pick=None, mc: ModelConfig | None = None) -> tuple[int, float, int, str]:
+    """``core.weights.sampler_settings`` with a DareError naming the bad setting; with the
+    model config ``mc``, pick "head" also needs a model with a hop head."""
     try:
-        return sampler_settings(schedule, votes, temperature, hot_after)
+        settings = sampler_settings(schedule, votes, temperature, hot_after, pick)
     except SamplerError as e:
         raise DareError(str(e)) from None
+    if mc is not None and settings[3] == "head" and not mc.hop_loss > 0:
+        raise DareError("pick 'head' needs weights with a hop head, and these have none "
+                        "(train with --set hop_loss=W, or pick 'majority')")
+    return settings
 
 
-def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> dict:
+def schedule_record(mc: ModelConfig, votes: int = 1, temperature: float = 1.0, hot_after: int = 0,
+                    pick: str = "majority") -> dict:
     """The sampler settings a weight file carries: schedule, DDIM steps, ``votes`` (hop
-    sequences sampled per plan, majority executed), ``temperature`` (the scale of DDIM's
-    initial noise) and ``hot_after`` (temperature 1 from the N-th visit of a node; 0 never);
-    the last three are the planners' defaults for this file."""
-    votes, temperature, hot_after = checked_sampler(None, votes, temperature, hot_after)
+    sequences sampled per plan), ``temperature`` (the scale of DDIM's initial noise),
+    ``hot_after`` (temperature 1 from the N-th visit of a node; 0 never) and ``pick`` (the
+    executed hop: the samples' majority, or the hop head's choice among them); the last four
+    are the planners' defaults for this file."""
+    votes, temperature, hot_after, pick = checked_sampler(None, votes, temperature, hot_after, pick, mc)
     s = cosine_schedule(mc.diffusion_steps)
     return {"kind": "squaredcos_cap_v2", "steps": mc.diffusion_steps, "ddim_steps": mc.ddim_steps,
-            "votes": votes, "temperature": temperature, "hot_after": hot_after,
+            "votes": votes, "temperature": temperature, "hot_after": hot_after, "pick": pick,
             "alphas_cumprod": s["alphas_cumprod"].tolist()}
 
 
 def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | None = None, votes: int = 1,
-                  temperature: float = 1.0, hot_after: int = 0) -> Path:
+                  temperature: float = 1.0, hot_after: int = 0, pick: str = "majority") -> Path:
     """Write a weight file. ``coord_scale`` is folded into the embedding (its kernel rows for
     x and y), so the file's model has coord_scale 1 and any reader computes the same function.
-    The training-only hop head (``ModelConfig.hop_loss``) is left out."""
-    params, mc = without_hop_head(dict(params), mc)
+    The hop head of a model trained with ``ModelConfig.hop_loss`` is kept (``pick`` "head"
+    plans with it)."""
     tree = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params))
     if mc.coord_scale != 1.0:
         import dataclasses
@@ -61,7 +68,7 @@ def export_params(params, mc: ModelConfig, cfg: EnvConfig, out, meta: dict | Non
         k[:2] *= np.float32(mc.coord_scale)
         tree["encoder"]["embed"]["kernel"] = k
         mc = dataclasses.replace(mc, coord_scale=1.0)
-    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes, temperature, hot_after), meta)
+    return write_weights(out, flatten(tree), mc.to_dict(), cfg.to_dict(), schedule_record(mc, votes, temperature, hot_after, pick), meta)
 
 
 def _to_dict(tree):

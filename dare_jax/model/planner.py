@@ -13,6 +13,10 @@ direction and are left out) is taken instead. The predicted path from the curren
 ``votes`` > 1 (not in the paper; a test-time lever) samples that many hop sequences from
 independent noise in one batched DDIM call and executes the hop most of them choose
 (ties go to the earliest sample); the plan drawn is that of the first sample choosing it.
+With ``pick`` "head" (not in the paper; a test-time lever) the executed hop is instead the
+samples' hop that the model's hop head (the linear read-out ``ModelConfig.hop_loss`` trains
+on the current belief feature) scores highest, ties to the earliest sample: the diffusion
+proposes ``votes`` plans, the head chooses one, and that sample's plan is drawn.
 
 ``temperature`` (not in the paper; a test-time lever) scales the initial noise x_T of
 DDIM: 1 is the trained sampler; below 1 draws the samples toward the model's mode, and 0
@@ -97,12 +101,12 @@ def plan_slots(robot: jax.Array, hops: jax.Array, cfg: EnvConfig, plan_len: int 
 
 @functools.lru_cache(maxsize=None)
 def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
-              votes: int = 1, temperature: float = 1.0, hot_after: int = 0) -> Planner:
+              votes: int = 1, temperature: float = 1.0, hot_after: int = 0, pick: str = "majority") -> Planner:
     """The DARE planner for a model config (weights come with ``Planner.with_params``)."""
     from dare_jax.core.errors import DareError
     from dare_jax.model.export import checked_sampler
 
-    votes, temperature, hot_after = checked_sampler(None, votes, temperature, hot_after)
+    votes, temperature, hot_after, pick = checked_sampler(None, votes, temperature, hot_after, pick, mc)
     if mc.action_dim != 2 * (2 * cfg.neighbour_radius + 1):
         raise DareError(f"model action_dim {mc.action_dim} does not fit neighbour_radius {cfg.neighbour_radius}")
     steps = mc.ddim_steps if steps is None else int(steps)
@@ -140,7 +144,10 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
             k, hops, ok = choose_hop(xs[0], o.robot_edge, cfg, mc.obs_horizon)
         else:
             ks, hops_v, oks = jax.vmap(lambda x: choose_hop(x, o.robot_edge, cfg, mc.obs_horizon))(xs)
-            i = majority(ks, cfg.n_neighbours)
+            if pick == "head":  # the hop head's highest-scoring sample (argmax: ties to the earliest)
+                i = jnp.argmax(model.apply({"params": params}, feat, method=DarePolicy.hop_logits)[ks])
+            else:
+                i = majority(ks, cfg.n_neighbours)
             k, hops, ok = ks[i], hops_v[i], oks[i]
         target = o.robot_nbr[k]
         plan = plan_slots(o.robot, hops, cfg)
@@ -148,7 +155,7 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32), visits=visits), plan
 
     n_steps = steps if sampler == "ddim" else mc.diffusion_steps
-    vote = (f", majority of {votes} samples" if votes > 1 else "") + \
+    vote = (f", {'the hop head' if pick == 'head' else 'majority'} of {votes} samples" if votes > 1 else "") + \
         (f", temperature {temperature:g}" if temperature != 1.0 else "") + \
         (f" (1 from a node's {ordinal(hot_after)} visit)" if hot_after and temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,
@@ -158,13 +165,15 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
 
 def load_dare(weights: str, cfg: EnvConfig, sampler: str = "ddim", steps: int | None = None,
               votes: int | None = None, temperature: float | None = None,
-              hot_after: int | None = None, load=None) -> Planner:
+              hot_after: int | None = None, load=None, pick: str | None = None) -> Planner:
     """A DARE planner with weights from an exported ``.npz`` (``load``: another reader of
     ``(path, cfg) -> (ModelConfig, params, manifest)``, e.g. ``dare_jax.train.weights.load_weights``
-    for RUN folders); ``votes``, ``temperature`` and ``hot_after`` None take the file's
-    recommendation (``export --votes --temperature --hot-after``; 1, 1 and 0 for a RUN and older files)."""
+    for RUN folders); ``votes``, ``temperature``, ``hot_after`` and ``pick`` None take the file's
+    recommendation (``export --votes --temperature --hot-after --pick``; 1, 1, 0 and "majority"
+    for a RUN and older files)."""
     from dare_jax.model.export import checked_sampler, load_weights
 
     mc, params, manifest = (load or load_weights)(weights, cfg)
-    votes, temperature, hot_after = checked_sampler((manifest or {}).get("schedule"), votes, temperature, hot_after)
-    return make_dare(mc, cfg, sampler, steps, votes, temperature, hot_after).with_params(params)
+    votes, temperature, hot_after, pick = checked_sampler((manifest or {}).get("schedule"), votes, temperature,
+                                                          hot_after, pick, mc)
+    return make_dare(mc, cfg, sampler, steps, votes, temperature, hot_after, pick).with_params(params)

@@ -6,7 +6,6 @@ belief features [G, d], ``predict_noise`` runs the noise model.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any
 
@@ -31,7 +30,7 @@ class DarePolicy(nn.Module):
     def setup(self):
         self.encoder = GraphEncoder(self.cfg, dtype=self.dtype)
         self.noise = NoiseModel(self.cfg)
-        if self.cfg.hop_loss > 0:  # the training-only read-out of ModelConfig.hop_loss
+        if self.cfg.hop_loss > 0:  # the read-out ModelConfig.hop_loss trains (planning with pick "head")
             self.hop = nn.Dense(hop_slots(self.cfg))
 
     def encode(self, g: FlatGraph):
@@ -60,11 +59,6 @@ def hop_radius(cfg: ModelConfig) -> int:
 def hop_slots(cfg: ModelConfig) -> int:
     """The robot's neighbour slots, (2r + 1)^2."""
     return (2 * hop_radius(cfg) + 1) ** 2
-
-
-def without_hop_head(params: dict, mc: ModelConfig) -> tuple[dict, ModelConfig]:
-    """The planning model of ``params``: the ``hop_loss`` read-out (training only) left out."""
-    return {k: v for k, v in params.items() if k != "hop"}, dataclasses.replace(mc, hop_loss=0.0)
 
 
 def decode_hops(x: jax.Array, r: int) -> jax.Array:

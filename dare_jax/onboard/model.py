@@ -457,10 +457,16 @@ class Policy:
         self.mc = mc
         self.encoder = Encoder(params["encoder"], mc)
         self.noise = NoiseModel(params["noise"], mc)
+        # the hop head (ModelConfig.hop_loss): logits of the robot's neighbour slots from its feature
+        self.hop = as_float32_tree(params["hop"]) if "hop" in params else None
         self.alphas_cumprod = np.asarray(alphas_cumprod, F32)
         self.ddim_steps = int(ddim_steps or mc.ddim_steps)
         self.timesteps = ddim_timesteps(self.alphas_cumprod.shape[0], self.ddim_steps)
         self.noise.step_tables(self.timesteps)
+
+    def hop_logits(self, feat: np.ndarray) -> np.ndarray:
+        """The hop head's logits float32[(2r + 1)^2] of the neighbour slots for a belief feature [d]."""
+        return dense(np.asarray(feat, F32), self.hop)
 
     def sample(self, cond: np.ndarray, noise: np.ndarray | None = None,
                rng: np.random.Generator | None = None, votes: int | None = None) -> np.ndarray:

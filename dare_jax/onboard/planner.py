@@ -114,7 +114,8 @@ class OnboardPlanner:
                  frontier_voxel: float | None = None, min_utility: int | None = None,
                  free_threshold: int = 25, occupied_threshold: int = 65, ddim_steps: int | None = None,
                  seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None,
-                 votes: int | None = None, temperature: float | None = None, hot_after: int | None = None):
+                 votes: int | None = None, temperature: float | None = None, hot_after: int | None = None,
+                 pick: str | None = None):
         try:
             self.mc = ModelConfig.from_dict(manifest["model"])
             sched = np.asarray(manifest["schedule"]["alphas_cumprod"], np.float32)
@@ -126,10 +127,13 @@ class OnboardPlanner:
         except Exception as e:  # noqa: BLE001 - any mismatch of arrays and manifest
             raise OnboardWeightsError(f"the weights do not fit their manifest ({type(e).__name__}: {e})") from None
         try:
-            self.votes, self.temperature, self.hot_after = sampler_settings(manifest["schedule"], votes, temperature,
-                                                                            hot_after)
+            self.votes, self.temperature, self.hot_after, self.pick = sampler_settings(
+                manifest["schedule"], votes, temperature, hot_after, pick)
         except SamplerError as e:
             raise OnboardError(str(e)) from None
+        if self.pick == "head" and self.policy.hop is None:
+            raise OnboardWeightsError("pick 'head' needs weights with a hop head, and these have none "
+                                      "(pick 'majority')")
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
             raise OnboardWeightsError(f"model action_dim {self.mc.action_dim} does not fit neighbour_radius "
@@ -230,8 +234,9 @@ class OnboardPlanner:
     def plan(self, grid, resolution: float, origin, robot_xy, noise: np.ndarray | None = None) -> np.ndarray:
         """Waypoints float64[Tp - To + 1, 2]: world (x, y) of the nodes after each predicted hop (the
         first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A], or
-        [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, ties to
-        the earliest sample, and its sample's path is returned, as ``model.planner``). With a
+        [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, or with
+        ``pick`` "head" the samples' hop the hop head scores highest, ties to the earliest
+        sample, and its sample's path is returned, as ``model.planner``). With a
         ``temperature`` other than 1 the noise (drawn or given) is scaled by it, or by 1 on a node
         this planner has stood on ``hot_after`` times (``model.planner``)."""
         t0 = time.perf_counter()
@@ -279,8 +284,11 @@ class OnboardPlanner:
         ok_all = g.edge[g.robot, all_hops[:, 0]].tolist()
         ks = [d if ok else fallback_choice(h, g.edge[g.robot], g.offsets, settings.self_slot)
               for d, ok, h in zip(decoded_all, ok_all, all_hops)]
-        counts = [ks.count(k) for k in ks]
-        best = counts.index(max(counts))  # the most chosen hop, ties to the earliest sample
+        if self.pick == "head" and len(ks) > 1:  # the head's highest-scoring sample, ties to the earliest
+            best = int(np.argmax(self.policy.hop_logits(feat)[ks]))
+        else:
+            counts = [ks.count(k) for k in ks]
+            best = counts.index(max(counts))  # the most chosen hop, ties to the earliest sample
         k, x, hops, decoded, ok = ks[best], xs[best], all_hops[best], decoded_all[best], ok_all[best]
         hops[0] = k
         self.prev_feature = feat
@@ -290,6 +298,7 @@ class OnboardPlanner:
         waypoints = origin[None, :] + (cells + 0.5) * res
         t3 = time.perf_counter()
         self.last = {"graph": g, "belief_feature": feat, "actions": x, "hops": hops, "decoded_first": decoded,
+                     "sample_hops": ks,
                      "fallback": not ok, "done": g.done, "robot_cell": rcell, "anchor_cell": anchor_cell,
                      "timings_ms": {"graph": 1e3 * (t1 - t0), "encoder": 1e3 * (t2 - t1),
                                     "sampler": 1e3 * (t3 - t2), "total": 1e3 * (t3 - t0)}}

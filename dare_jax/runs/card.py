@@ -154,6 +154,15 @@ def _temperature_note(meta: dict) -> str:
     return f", initial noise x {t:g} (temperature{hot}; not in the paper)"
 
 
+def _votes_note(meta: dict) -> str:
+    v = meta.get("votes") or 1
+    if v == 1:
+        return ", one sample per plan"
+    if meta.get("pick") == "head":
+        return f", of {v} samples per plan the hop the hop head scores highest (not in the paper)"
+    return f", majority hop of {v} samples per plan (not in the paper)"
+
+
 def _fmt(value, spec: str, missing: str = "-") -> str:
     """``value`` formatted with ``spec``, or ``missing`` when the log holds none (null or absent)."""
     return missing if value is None else format(value, spec)
@@ -212,7 +221,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         f"| steps | {meta['step']} of a {tc['steps']}-step schedule, batch {tc['batch_size']}, "
         f"peak lr {cfg['lr']}, seed {cfg['seed']} |",
         f"| sampler | DDIM, {mc['ddim_steps']} step{'s' if mc['ddim_steps'] != 1 else ''}"
-        f"{', majority hop of ' + str(meta.get('votes')) + ' samples per plan (not in the paper)' if (meta.get('votes') or 1) > 1 else ', one sample per plan'}"
+        f"{_votes_note(meta)}"
         f"{_temperature_note(meta)} |",
         f"| samples seen | {meta['step'] * tc['batch_size']}"
         f"{' (this run; plus those of the model it started from)' if cfg.get('init') or cfg.get('teacher') else ''} |",
@@ -238,7 +247,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
               f"dare-jax export {run} --out {weights} --which {meta['which']}"
               f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
               f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
-              f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}", "```", ""]
+              f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}"
+              f"{' --pick head' if meta.get('pick') == 'head' else ''}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path
