@@ -17,9 +17,13 @@ already taken), and returns the hops from the current step on as node positions 
 centres); the first is always an edge of the robot's node (when the decoded hop is not, the
 neighbour best matching the next 3 hops' directions, as ``model.planner.fallback_choice``).
 State kept between calls: the lattice anchor, the previous belief feature (observation
-horizon 2; the first call repeats its own), the visited nodes and the sampling RNG.
+horizon 2; the first call repeats its own), the visited nodes and the sampling RNG. The
+sampler settings (votes, temperature, hot-after, pick) are the file's unless given: with
+``votes`` V > 1 it samples V plans and drives the hop most choose, or with ``pick="head"``
+the one the file's hop head scores highest (``model.planner``).
 ``planner.done`` is True once the last graph had no utility left (exploration complete);
-``planner.last`` holds that call's graph, decoded hops and timings (ms).
+``planner.last`` holds that call's graph, decoded hops (and each sample's first hop) and
+timings (ms).
 """
 
 from __future__ import annotations
