@@ -80,12 +80,14 @@ def test_has_validation_reads_the_log(tmp_path):
 def test_card_says_when_the_losses_include_the_hop_head(tmp_path):
     corpus = _corpus(tmp_path / "corpus", DEMOS_META)
     run = _run(tmp_path, corpus, [{"kind": "train", "step": 2, "loss": 0.5},
-                                  {"kind": "val", "step": 2, "val_loss": 0.75, "val_hop_acc": 0.25}], hop_loss=0.1)
+                                  {"kind": "val", "step": 2, "val_loss": 0.75, "val_hop_acc": 0.25,
+                                   "val_head_acc": 0.5}], hop_loss=0.1)
     meta = {"step": 2, "ema": True, "which": "latest", "votes": 1, "temperature": 1.0, "hot_after": 0}
     card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", meta).read_text()
     assert "| validation loss (EMA, with the hop head's cross-entropy x 0.1) | 0.7500 at step 2 |" in card
     assert "| last train loss (with the hop head's cross-entropy x 0.1) | 0.5000 |" in card
     assert "hop_loss=0.1" in card  # the reproduce line trains with it
+    assert "| open-loop hop head accuracy (val, EMA) | 50.0% (its most likely hop is the expert's) |" in card
     # planning with the head: the sampler line and the export line say so
     card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", {**meta, "votes": 5, "pick": "head"}).read_text()
     assert "of 5 samples per plan the hop the hop head scores highest (not in the paper)" in card

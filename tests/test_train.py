@@ -659,6 +659,11 @@ def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_keeps(tiny_corpus,
     ce = -log_p[np.arange(len(hop)), hop]
     assert ce.min() > 0
     np.testing.assert_allclose(with_ce, base + 0.25 * ce, rtol=1e-5)
+    from dare_jax.train.step import head_accuracy  # validation's accuracy of the head: its argmax is the hop
+
+    acc = float(head_accuracy(hmc, params, FlatGraph(**{k: jnp.asarray(v) for k, v in packs.items()}),
+                              jnp.asarray(actions)))
+    assert acc == pytest.approx(np.mean(logits.argmax(1) == hop))
 
     npz = export_params(params, hmc, TINY, tmp_path / "w.npz", votes=3, pick="head")
     fmc, file_params, manifest = load_weights(npz, TINY)

@@ -233,6 +233,8 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         if vals else "| validation loss | - (no validation split) |",
         f"| open-loop hop accuracy (val, EMA) | {vals[-1]['val_hop_acc']:.1%} (the sampled hop is the expert's) |"
         if vals and vals[-1].get("val_hop_acc") is not None else "| open-loop hop accuracy | - |",
+        *([f"| open-loop hop head accuracy (val, EMA) | {vals[-1]['val_head_acc']:.1%} (its most likely hop is "
+           "the expert's) |"] if vals and vals[-1].get("val_head_acc") is not None else []),
         f"| last train loss{' (' + hop + ')' if hop else ''} | {_fmt(train_recs[-1].get('loss'), '.4f')} |" if train_recs else "| last train loss | - |",
     ]
     if rolls:

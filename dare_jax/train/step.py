@@ -279,3 +279,24 @@ def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
 def make_eval_hops(mc: ModelConfig):
     """jit(vmap over runs) of ``hop_accuracy``."""
     return jax.jit(vmap_leading(functools.partial(hop_accuracy, mc), (0, None, None, None)))
+
+
+def head_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions):
+    """The hop head's open-loop agreement with the expert (``mc.hop_loss`` > 0): the fraction
+    of samples (D packs [D, ...], actions [D, b, Tp, A]) whose most likely neighbour slot,
+    from the current observation's feature, is the expert's current hop."""
+    model = DarePolicy(mc)
+    d, b = actions.shape[:2]
+
+    def one(g, a):
+        cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
+        logits = model.apply({"params": params}, cond[:, -1], method=DarePolicy.hop_logits)
+        return jnp.mean(jnp.argmax(logits, -1) == decode_hops(a[:, mc.obs_horizon - 1], hop_radius(mc)))
+
+    return vmap_leading(one, (0, 0))(packs, actions).mean(0)
+
+
+@functools.lru_cache(maxsize=None)
+def make_eval_heads(mc: ModelConfig):
+    """jit(vmap over runs) of ``head_accuracy``."""
+    return jax.jit(vmap_leading(functools.partial(head_accuracy, mc), (0, None, None)))
