@@ -36,14 +36,15 @@ def _cli(capsys, *args) -> tuple[int, str]:
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory):
     """The test preset's initial weights as an exported file (epsilon prediction, 5 DDIM steps,
-    3 votes at temperature 0.5, 1 from a node's 2nd visit)."""
+    3 votes at temperature 0.5, 1 from a node's 2nd visit; a hop head, which picks)."""
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import new_states
 
     mc, tc = preset("test")
+    mc = dataclasses.replace(mc, hop_loss=0.1)
     params = jax.tree_util.tree_map(lambda x: x[0], new_states(mc, tc, TINY, [3], [1e-3]).ema)
     return export_params(params, mc, TINY, tmp_path_factory.mktemp("teacher") / "teacher.npz", votes=3,
-                         temperature=0.5, hot_after=2)
+                         temperature=0.5, hot_after=2, pick="head")
 
 
 def test_the_loss_is_zero_for_a_student_that_samples_as_its_teacher(teacher):
@@ -123,14 +124,17 @@ def test_distill_freezes_the_encoder_resumes_exactly_and_exports_a_planner(tiny_
     # teacher's sampler settings unless export is given others
     out = tmp_path / "student.npz"
     assert _cli(capsys, "export", full, "--out", out)[0] == 0
-    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step, majority of 3")
+    assert load_dare(str(out), TINY).description.startswith("DARE diffusion policy (ddim, 1 step, the hop head of 3")
     planner = OnboardPlanner.from_file(out, seed=0)
-    assert planner.policy.ddim_steps == 1 and (planner.votes, planner.temperature, planner.hot_after) == (3, 0.5, 2)
+    assert planner.policy.ddim_steps == 1
+    assert (planner.votes, planner.temperature, planner.hot_after, planner.pick) == (3, 0.5, 2, "head")
+    np.testing.assert_array_equal(planner.policy.hop["kernel"], np.asarray(tparams["hop"]["kernel"]))  # the teacher's
     one = tmp_path / "one.npz"
     assert _cli(capsys, "export", full, "--out", one, "--votes", "1", "--no-card")[0] == 0
     assert OnboardPlanner.from_file(one, seed=0).votes == 1
     card = out.with_suffix(".md").read_text()
     assert f"| distilled from | `{teacher}`" in card and "DDIM, 1 step," in card
+    assert "cross-entropy" not in card  # a distillation's loss has none
     assert (f"dare-jax distill {teacher} --ddim-steps 1 --teacher-steps 5 --data {tiny_corpus} --out {full} "
             f"--config test --seed 0 --steps {STEPS}") in card
 

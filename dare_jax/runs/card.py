@@ -205,8 +205,10 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
     info = corpus_info([Path(p) for p in cfg["data"]])
     t = training_time(run)
     mc, tc = cfg["model"], cfg["train"]
-    # the losses of a run with the hop head include its cross-entropy (the file leaves the head out)
-    hop = f"with the hop head's cross-entropy x {mc['hop_loss']:g}" if mc.get("hop_loss", 0) > 0 else ""
+    # the losses of a run with the hop head include its cross-entropy; a distillation's never
+    # do (a student keeps its teacher's head, untrained)
+    hop = f"with the hop head's cross-entropy x {mc['hop_loss']:g}" \
+        if mc.get("hop_loss", 0) > 0 and not cfg.get("teacher") else ""
     lines = [
         f"# DARE weights: `{weights.name}`", "",
         f"Exported from `{run}` at step {meta['step']} ({'EMA' if meta['ema'] else 'raw'} weights, "

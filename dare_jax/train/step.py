@@ -191,10 +191,14 @@ def train_step_single(mc: ModelConfig, tc: TrainConfig, state: TrainState, packs
     updates, opt_state = make_tx(tc).update(grads, state.opt_state, state.params)
     updates = jax.tree_util.tree_map(lambda u: u * state.lr, updates)
     params = optax.apply_updates(state.params, updates)
+    if tmc is not None and "hop" in params:  # a student keeps its teacher's hop head as it is (no decay)
+        params = {**params, "hop": state.params["hop"]}
     decay = ema_decay(state.step, tc.ema_power, tc.ema_max)
     ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, state.ema, params)
     if tmc is not None and tc.encoder_frozen:  # the frozen encoder's average is itself (exactly, not up to rounding)
         ema = {**ema, "encoder": params["encoder"]}
+    if tmc is not None and "hop" in params:
+        ema = {**ema, "hop": params["hop"]}
     metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
                "lr": state.lr * lr_shape(tc)(state.step)}
     return state.replace(step=state.step + 1, params=params, ema=ema, opt_state=opt_state), metrics
