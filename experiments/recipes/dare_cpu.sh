@@ -62,9 +62,9 @@ if [[ -n ${DARE_RECIPE_SMOKE:-} ]]; then
     CONFIG=test EPISODES=8 BC_STEPS=20 DAGGER_EPISODES=4 FT_STEPS=10 DISTILL_STEPS=10 BC_CHECKS=0 FT_CHECKS=0 STUDENT_ENC=1
 fi
 
-# the sampler the shipped files plan with: the majority hop of 5 samples, initial noise x 0.5,
-# temperature 1 from a node's 3rd visit
-SAMPLER="--votes 5 --temperature 0.5 --hot-after 3"
+# the sampler the shipped files plan with: of 5 samples, the hop the hop head scores highest
+# (hop-pick.md), initial noise x 0.5, temperature 1 from a node's 3rd visit
+SAMPLER="--votes 5 --temperature 0.5 --hot-after 3 --pick head"
 # plus a cross-entropy on the expert's current hop from the encoder's belief feature (hop-loss.md)
 TRAIN_SET="prediction=sample augment=true diffusion_batch=4 hop_loss=0.1"
 

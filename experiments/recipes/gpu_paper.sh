@@ -47,7 +47,7 @@ fi
 # the settings of the `cpu` recipe's behaviour cloning (dare_cpu.sh) and the shipped sampler
 TRAIN_SET="prediction=sample augment=true diffusion_batch=4 hop_loss=0.1"
 BENCH_SET="--diffusion-batch 4 --hop-loss 0.1"  # the same draws and head, for `bench train`
-SAMPLER="--votes 5 --temperature 0.5 --hot-after 3"
+SAMPLER="--votes 5 --temperature 0.5 --hot-after 3 --pick head"
 WHEELS="tyro docstring-parser typeguard"  # the dependencies a JAX GPU image usually lacks
 
 case $cmd in
