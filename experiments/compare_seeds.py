@@ -1,11 +1,12 @@
 """Is weight file A really shorter than B? Paired comparison over several evaluation seeds.
 
-    .venv/bin/python experiments/compare_seeds.py [--planner dare] A1/results.json A2/results.json ... \
-        --vs B1/results.json B2/results.json ...
+    .venv/bin/python experiments/compare_seeds.py [--planner dare] [--vs-planner NAME] \
+        A1/results.json A2/results.json ... --vs B1/results.json B2/results.json ...
 
-Each side is one or more ``dare-jax evaluate`` runs of the same planner on the same maps with
+Each side is one or more ``dare-jax evaluate`` runs of a planner on the same maps with
 different ``--seed`` (the seed varies only the policy's sampling; starts come from the map
-files). Every map's distance is averaged over that side's seeds, then the two sides are
+files): ``--planner`` on side A and on side B, unless ``--vs-planner`` names B's (e.g.
+``--vs-planner tare``: DARE against TARE Local, each averaged over its own seeds). Every map's distance is averaged over that side's seeds, then the two sides are
 compared map by map (``stats.seed_averaged_comparison``). Prints JSON: both sides' seed-by-seed
 means (their spread is the noise of a single evaluation), the mean difference A - B with its
 standard error, A's win rate and the one-tailed p of "A shorter".
@@ -51,6 +52,10 @@ def main(argv: list[str]) -> None:
     if "--planner" in argv:
         i = argv.index("--planner")
         planner, argv = argv[i + 1], argv[:i] + argv[i + 2:]
+    vs_planner = planner
+    if "--vs-planner" in argv:
+        i = argv.index("--vs-planner")
+        vs_planner, argv = argv[i + 1], argv[:i] + argv[i + 2:]
     if "--vs" not in argv:
         raise SystemExit(__doc__)
     i = argv.index("--vs")
@@ -58,10 +63,10 @@ def main(argv: list[str]) -> None:
     if not a_files or not b_files:
         raise SystemExit(__doc__)
     maps_a, a = distances(a_files, planner)
-    maps_b, b = distances(b_files, planner)
+    maps_b, b = distances(b_files, vs_planner)
     if maps_a != maps_b:
         raise SystemExit("the two sides were evaluated on different maps")
-    out = {"planner": planner, "maps": len(maps_a), "a": [str(f) for f in a_files], "b": [str(f) for f in b_files],
+    out = {"planner": planner, **({"vs_planner": vs_planner} if vs_planner != planner else {}), "maps": len(maps_a), "a": [str(f) for f in a_files], "b": [str(f) for f in b_files],
            **seed_averaged_comparison(a, b)}
     print(json.dumps(out, indent=1))
 

@@ -60,10 +60,10 @@ def test_compare_seeds_script_pairs_results_and_names_a_bad_file(tmp_path, capsy
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
 
-    def results(name, dist):
+    def results(name, dist, planner="dare"):
         f = tmp_path / f"{name}.json"
         eps = [{"map": f"{i}.png", "distance_m": d} for i, d in enumerate(dist)]
-        f.write_text(json.dumps({"planners": {"dare": {"episodes": eps}}}))
+        f.write_text(json.dumps({"planners": {planner: {"episodes": eps}}}))
         return str(f)
 
     a = [results("a0", [500, 510, 600]), results("a1", [502, 508, 590])]
@@ -71,6 +71,13 @@ def test_compare_seeds_script_pairs_results_and_names_a_bad_file(tmp_path, capsy
     mod.main(["compare_seeds.py", *a, "--vs", *b])
     out = json.loads(capsys.readouterr().out)
     assert out["maps"] == 3 and out["seeds_a"] == 2 and out["mean_diff_m"] == pytest.approx(np.mean([501 - 520, 509 - 515, 595 - 610]))
+    # another planner on side B (DARE against TARE Local)
+    t = [results("t0", [490, 530, 600], "tare")]
+    mod.main(["compare_seeds.py", *a, "--vs-planner", "tare", "--vs", *t])
+    out = json.loads(capsys.readouterr().out)
+    assert out["vs_planner"] == "tare" and out["mean_diff_m"] == pytest.approx(np.mean([501 - 490, 509 - 530, 595 - 600]))
+    with pytest.raises(SystemExit, match="no planner 'tare'"):
+        mod.main(["compare_seeds.py", *a, "--vs-planner", "tare", "--vs", *b])
     (tmp_path / "bad.json").write_text("{")
     for bad, says in ((str(tmp_path / "none.json"), "cannot read it"), (str(tmp_path / "bad.json"), "not JSON")):
         with pytest.raises(SystemExit, match=says):
