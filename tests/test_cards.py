@@ -92,3 +92,15 @@ def test_card_says_when_the_losses_include_the_hop_head(tmp_path):
     card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", {**meta, "votes": 5, "pick": "head"}).read_text()
     assert "of 5 samples per plan the hop the hop head scores highest (not in the paper)" in card
     assert "--votes 5 --pick head" in card and "majority" not in card
+
+
+def test_card_takes_a_given_reproduce_section(tmp_path):
+    """``reproduce`` text replaces the run's own commands (a recipe's last export names the recipe)."""
+    corpus = _corpus(tmp_path / "corpus", DEMOS_META)
+    run = _run(tmp_path, corpus, [{"kind": "train", "step": 2, "loss": 0.5}])
+    meta = {"step": 2, "ema": True, "which": "latest", "votes": 1, "temperature": 1.0, "hot_after": 0}
+    text = "Made by `recipe.sh`: 1.00 h.\n\n```bash\nrecipe.sh FOLDER\n```\n"
+    card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", meta, reproduce=text).read_text()
+    section = card.split("## Reproduce\n\n", 1)[1]
+    assert section.startswith(text) and "dare-jax" not in section
+    assert "dare-jax train" in write_card(tmp_path / "v.md", run, tmp_path / "v.npz", meta).read_text()

@@ -488,14 +488,20 @@ def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, s
                          env={**os.environ, "DARE_RECIPE_DRY_RUN": "1", "DARE_RECIPE_SMOKE": smoke,
                               "DARE_MAPS_DIR": "maps"}).stdout
     calls = _parsed_commands(monkeypatch, out)
-    assert [c[0] for c in calls] == ["demos", "train", "export", "demos", "train", "export", "distill", "export"]
+    assert [c[0] for c in calls] == ["demos", "train", "export", "demos", "train", "export", "distill", "export",
+                                     "evaluate", "evaluate", "export", "export"]
     made = set()
     for name, args in calls:
-        reads = [*args.get("data", ()), args.get("init"), args.get("takeover"), args.get("run"), args.get("teacher")]
+        reads = [*args.get("data", ()), args.get("init"), args.get("takeover"), args.get("run"), args.get("teacher"),
+                 *(w.split("=", 1)[1] for w in args.get("weights", ())),
+                 args["eval_results"].parent if args.get("eval_results") else None]
         for path in filter(None, reads):
             assert str(path) in made, f"{name} reads {path}, which no earlier step makes"
-        assert name == "export" or args.get("resume", name == "demos"), f"{name} does not resume"
+        assert name in ("export", "evaluate") or args.get("resume", name == "demos"), f"{name} does not resume"
         made.add(str(args["out"]))
+    # the last two exports rewrite the two files' cards: their evaluation and the recipe as their Reproduce
+    assert [str(c[1]["out"]) for c in calls[-2:]] == [str(calls[5][1]["out"]), str(calls[7][1]["out"])]
+    assert {str(c[1]["reproduce"]) for c in calls[-2:]} == {str(tmp_path / "r" / "reproduce.md")}
     capsys.readouterr()
 
 
@@ -539,3 +545,14 @@ def test_pick_head_with_weights_without_a_hop_head_is_one_line(capsys, tmp_path)
     assert rc == 1 and lines == ["dare-jax: error: pick 'head' needs weights with a hop head, and these have none "
                                  "(train with --set hop_loss=W, or pick 'majority')"], err
     assert not (tmp_path / "eval").exists()
+
+
+def test_export_names_a_reproduce_file_it_cannot_use(capsys, tmp_path):
+    """``export --reproduce FILE``: a missing or empty FILE is one line, before anything is written."""
+    (tmp_path / "empty.md").write_text("  \n")
+    for f, says in (("none.md", "cannot read it as text"), ("empty.md", "the file is empty")):
+        rc, out, err = run(capsys, "export", str(tmp_path / "run"), "--out", str(tmp_path / "w.npz"),
+                           "--reproduce", str(tmp_path / f))
+        lines = err.strip().splitlines()
+        assert rc == 1 and len(lines) == 1 and lines[0].startswith(f"dare-jax: error: --reproduce {tmp_path / f}: {says}")
+    assert not (tmp_path / "w.npz").exists()

@@ -183,7 +183,7 @@ def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
            which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None,
            votes: int | None = None, temperature: float | None = None, hot_after: int | None = None,
-           pick: Literal["majority", "head"] | None = None) -> None:
+           pick: Literal["majority", "head"] | None = None, reproduce: Path | None = None) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
     ``--votes V`` records the planners' default for the file: sample V hop sequences per
@@ -213,11 +213,22 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
             (unset: 0, or the teacher's).
         pick: the planners' default choice among the samples: majority (the hop most choose)
             or head (the one the hop head scores highest) (unset: majority, or the teacher's).
+        reproduce: a markdown file whose text is the card's Reproduce section, instead of the
+            run's own commands (a recipe's last step names the recipe).
     """
     from dare_jax.model.export import export_params
     from dare_jax.train.loop import read_run_config
     from dare_jax.train.weights import load_run_params
 
+    text = None
+    if reproduce is not None:
+        try:
+            text = Path(reproduce).read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise DareError(f"--reproduce {reproduce}: cannot read it as text "
+                            f"({getattr(e, 'strerror', None) or e})") from None
+        if not text.strip():
+            raise DareError(f"--reproduce {reproduce}: the file is empty")
     mc, params, info = load_run_params(run, None, which=which, ema=ema)
     if info.get("which_note"):
         print(f"dare-jax: export --which {which}: {info['which_note']}", file=sys.stderr)
@@ -233,7 +244,7 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
     if card:
         from dare_jax.runs.card import write_card
 
-        write_card(path.with_suffix(".md"), run, path, meta, eval_results)
+        write_card(path.with_suffix(".md"), run, path, meta, eval_results, reproduce=text)
     print(json.dumps({"out": str(path), "bytes": path.stat().st_size, **meta}))
 
 

@@ -194,7 +194,11 @@ def _is_takeover(meta: dict) -> bool:
     return bool(meta.get("takeover")) or any(x.get("meta", {}).get("takeover") for x in meta.get("merged", []))
 
 
-def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None) -> Path:
+def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None,
+               reproduce: str | None = None) -> Path:
+    """The model card of ``weights`` exported from ``run``. Its Reproduce section holds the
+    commands of the run itself (its corpora, its training, the export), or ``reproduce``,
+    markdown text that replaces them (e.g. the recipe whose last step this export is)."""
     import jax
 
     cfg = json.loads((Path(run) / "config.json").read_text())
@@ -245,6 +249,11 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         lines.append(f"| closed-loop check | step {r['step']}: {_fmt(r.get('rollout_success'), '.0%')} of "
                      f"{_fmt(r.get('rollout_episodes'), '.0f')} episodes finished"
                      f"{', ' + _fmt(distance, '.1f') + ' m' if distance is not None else ' (no distance to finish)'} |")
+    if reproduce is not None:
+        lines += ["", "## Reproduce", "", reproduce.strip("\n"), ""]
+        lines += evaluation_section(eval_results)
+        path.write_text("\n".join(lines))
+        return path
     lines += ["", "## Reproduce", "", "```bash",
               *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
               _train_command(cfg, run),

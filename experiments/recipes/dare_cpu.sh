@@ -5,7 +5,7 @@
 #
 #   experiments/recipes/dare_cpu.sh FOLDER
 #
-# FOLDER holds everything the recipe writes (corpora/, runs/, weights/); keep it outside the
+# FOLDER holds everything the recipe writes (corpora/, runs/, weights/, eval/); keep it outside the
 # repository. The recipe is resumable: run the same line again after a stop and it skips the
 # steps that finished and continues the one that stopped (corpora and trainings resume
 # exactly where they were saved). Each run of a step, finished or stopped, appends its wall
@@ -57,9 +57,10 @@ step() {
 }
 
 CONFIG=cpu EPISODES=2400 BC_STEPS=16000 DAGGER_EPISODES=640 FT_STEPS=4000 DISTILL_STEPS=4000
-BC_CHECKS=4000 FT_CHECKS=2000 WORKERS=2 STUDENT_ENC=2
+BC_CHECKS=4000 FT_CHECKS=2000 WORKERS=2 STUDENT_ENC=2 EVAL_MAPS=100
 if [[ -n ${DARE_RECIPE_SMOKE:-} ]]; then
     CONFIG=test EPISODES=8 BC_STEPS=20 DAGGER_EPISODES=4 FT_STEPS=10 DISTILL_STEPS=10 BC_CHECKS=0 FT_CHECKS=0 STUDENT_ENC=1
+    EVAL_MAPS=2
 fi
 
 # the sampler the shipped files plan with: of 5 samples, the hop the hop head scores highest
@@ -90,6 +91,26 @@ step teacher-export export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --wh
 step distill distill "$R/weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 --encoder-layers $STUDENT_ENC \
     --data "$R/corpora/expert" --out "$R/runs/student" --config $CONFIG --seed 0 --steps $DISTILL_STEPS --resume
 step student-export export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER
+# 6. the model cards: each file on the stand-ins (train maps 1-100, seed 0) beside the
+#    weight-free planners, and this recipe, with its total time so far, as their Reproduce section
+for who in teacher student; do
+    w=$R/weights/dare_cpu.npz
+    [[ $who == student ]] && w=$R/weights/dare_cpu_1step.npz
+    step $who-eval evaluate --planners dare,tare,utility,optimal --weights "dare=$w" --maps "$M" --limit $EVAL_MAPS \
+        --max-steps 256 --batch 50 --seed 0 --out "$R/eval/$who"
+done
+if [[ -z $DRY && ! -e $R/done/student-card ]]; then
+    awk -F'\t' -v folder="$R" '{s += $2} END {
+        printf "The output of the recipe `experiments/recipes/dare_cpu.sh`, from the authors'"'"' train maps (its one\n"
+        printf "input) to this file: %.2f h on this machine before this card, the sum of its steps'"'"' times in\n", s / 3600
+        printf "its `times.tsv`. Rerunning the same line resumes it after a stop.\n\n```bash\n"
+        printf "DARE_MAPS_DIR=<the authors'"'"' train maps> experiments/recipes/dare_cpu.sh FOLDER\n```\n"
+    }' "$R/times.tsv" > "$R/reproduce.md"
+fi
+step teacher-card export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --which latest $SAMPLER \
+    --eval-results "$R/eval/teacher/results.json" --reproduce "$R/reproduce.md"
+step student-card export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER \
+    --eval-results "$R/eval/student/results.json" --reproduce "$R/reproduce.md"
 
 if [[ -z $DRY ]]; then
     awk -F'\t' '{s += $2} END {printf "recipe: done; %.2f h in all (times.tsv)\n", s / 3600}' \
