@@ -249,19 +249,18 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
         lines.append(f"| closed-loop check | step {r['step']}: {_fmt(r.get('rollout_success'), '.0%')} of "
                      f"{_fmt(r.get('rollout_episodes'), '.0f')} episodes finished"
                      f"{', ' + _fmt(distance, '.1f') + ' m' if distance is not None else ' (no distance to finish)'} |")
+    lines += ["", "## Reproduce", ""]
     if reproduce is not None:
-        lines += ["", "## Reproduce", "", reproduce.strip("\n"), ""]
-        lines += evaluation_section(eval_results)
-        path.write_text("\n".join(lines))
-        return path
-    lines += ["", "## Reproduce", "", "```bash",
-              *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
-              _train_command(cfg, run),
-              f"dare-jax export {run} --out {weights} --which {meta['which']}"
-              f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
-              f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
-              f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}"
-              f"{' --pick head' if meta.get('pick') == 'head' else ''}", "```", ""]
+        lines += [reproduce.strip("\n"), ""]
+    else:
+        lines += ["```bash",
+                  *[_demos_command(d, m) for d, m in zip(cfg["data"], info.get("meta", []))],
+                  _train_command(cfg, run),
+                  f"dare-jax export {run} --out {weights} --which {meta['which']}"
+                  f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
+                  f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
+                  f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}"
+                  f"{' --pick head' if meta.get('pick') == 'head' else ''}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path

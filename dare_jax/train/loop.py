@@ -45,7 +45,6 @@ from dare_jax.train.data import Prefetcher, fixed_batches, pack_batch
 from dare_jax.train.step import (
     TrainState,
     init_state,
-    make_eval_heads,
     make_eval_hops,
     make_eval_loss,
     make_train_step,
@@ -502,18 +501,16 @@ def validate(plan: Plan, group: Group, batches: Batches, step: int):
     tea = plan.teacher
     eval_fn = make_eval_loss(plan.mc, plan.tc, tea.mc) if tea else make_eval_loss(plan.mc)
     hops_fn, put = make_eval_hops(plan.mc), batches.put
-    heads_fn = make_eval_heads(plan.mc) if plan.mc.hop_loss > 0 else None
     tot, hits, head_hits = (np.zeros(len(group.runs)) for _ in range(3))
     for packs, actions in batches.val:
         g, a = FlatGraph(**jax.tree_util.tree_map(put, packs)), put(actions)
         tot += np.asarray(eval_fn(group.states.ema, g, a, jax.random.key(1), *([tea.params] if tea else [])))
-        hits += np.asarray(hops_fn(group.states.ema, g, a, jax.random.key(2)))
-        if heads_fn is not None:
-            head_hits += np.asarray(heads_fn(group.states.ema, g, a))
+        hop, head = hops_fn(group.states.ema, g, a, jax.random.key(2))
+        hits, head_hits = hits + np.asarray(hop), head_hits + np.asarray(head)
     v, h = tot / len(batches.val), hits / len(batches.val)
     for i, log in enumerate(group.logs):
         log.write("val", step, {"val_loss": v[i], "val_hop_acc": h[i],
-                                **({"val_head_acc": head_hits[i] / len(batches.val)} if heads_fn else {})})
+                                **({"val_head_acc": head_hits[i] / len(batches.val)} if plan.mc.hop_loss > 0 else {})})
         group.last_acc[i] = float(h[i])
     return v
 

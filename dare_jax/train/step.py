@@ -254,19 +254,34 @@ def make_eval_loss(mc: ModelConfig, tc: TrainConfig | None = None, tmc: ModelCon
     return jax.jit(vmap_leading(dfn, (0, None, None, None, None)))
 
 
+def _pack_cond(mc: ModelConfig, params, g: FlatGraph, b: int):
+    """Belief features [b, To, d] of one pack of b samples."""
+    return DarePolicy(mc).apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
+
+
+def _sampled_hits(mc: ModelConfig, params, cond, a, k):
+    """Per token float[Tp]: the fraction of one pack's samples whose DDIM-sampled hop (the
+    initial noise drawn from the key k) is the expert's."""
+    radius = hop_radius(mc)
+    x = sample_with(mc, params, cond, jax.random.normal(jax.random.split(k)[0], a.shape, jnp.float32),
+                    mc.ddim_steps)
+    return jnp.mean(decode_hops(x, radius) == decode_hops(a, radius), axis=0)
+
+
+def _head_hits(mc: ModelConfig, params, cond, a):
+    """The fraction of one pack's samples whose hop head's most likely slot, from the current
+    observation's feature, is the expert's current hop."""
+    logits = DarePolicy(mc).apply({"params": params}, cond[:, -1], method=DarePolicy.hop_logits)
+    return jnp.mean(jnp.argmax(logits, -1) == decode_hops(a[:, mc.obs_horizon - 1], hop_radius(mc)))
+
+
 def token_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
     """Per predicted token float[Tp]: the fraction of samples (D packs [D, ...], actions
     [D, b, Tp, A]) whose DDIM-sampled hop is the expert's."""
-    model = DarePolicy(mc)
-    radius = hop_radius(mc)
     d, b = actions.shape[:2]
 
     def one(g, a, k):
-        cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
-        # the initial noise ddim_sample draws from the key k
-        x = sample_with(mc, params, cond, jax.random.normal(jax.random.split(k)[0], a.shape, jnp.float32),
-                        mc.ddim_steps)
-        return jnp.mean(decode_hops(x, radius) == decode_hops(a, radius), axis=0)
+        return _sampled_hits(mc, params, _pack_cond(mc, params, g, b), a, k)
 
     return vmap_leading(one, (0, 0, 0))(packs, actions, jax.random.split(key, d)).mean(0)
 
@@ -279,28 +294,30 @@ def hop_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions, key):
     return token_accuracy(mc, params, packs, actions, key)[mc.obs_horizon - 1]
 
 
-@functools.lru_cache(maxsize=None)
-def make_eval_hops(mc: ModelConfig):
-    """jit(vmap over runs) of ``hop_accuracy``."""
-    return jax.jit(vmap_leading(functools.partial(hop_accuracy, mc), (0, None, None, None)))
-
-
 def head_accuracy(mc: ModelConfig, params, packs: FlatGraph, actions):
     """The hop head's open-loop agreement with the expert (``mc.hop_loss`` > 0): the fraction
     of samples (D packs [D, ...], actions [D, b, Tp, A]) whose most likely neighbour slot,
     from the current observation's feature, is the expert's current hop."""
-    model = DarePolicy(mc)
+    b = actions.shape[1]
+    return vmap_leading(lambda g, a: _head_hits(mc, params, _pack_cond(mc, params, g, b), a),
+                        (0, 0))(packs, actions).mean(0)
+
+
+def validation_accuracies(mc: ModelConfig, params, packs: FlatGraph, actions, key):
+    """(``hop_accuracy``, ``head_accuracy``) from one encoding of each pack; the head's is NaN
+    for a model without the head."""
     d, b = actions.shape[:2]
 
-    def one(g, a):
-        cond = model.apply({"params": params}, g, method=DarePolicy.encode).reshape(b, mc.obs_horizon, -1)
-        logits = model.apply({"params": params}, cond[:, -1], method=DarePolicy.hop_logits)
-        return jnp.mean(jnp.argmax(logits, -1) == decode_hops(a[:, mc.obs_horizon - 1], hop_radius(mc)))
+    def one(g, a, k):
+        cond = _pack_cond(mc, params, g, b)
+        head = _head_hits(mc, params, cond, a) if mc.hop_loss > 0 else jnp.float32(jnp.nan)
+        return _sampled_hits(mc, params, cond, a, k)[mc.obs_horizon - 1], head
 
-    return vmap_leading(one, (0, 0))(packs, actions).mean(0)
+    hop, head = vmap_leading(one, (0, 0, 0))(packs, actions, jax.random.split(key, d))
+    return hop.mean(0), head.mean(0)
 
 
 @functools.lru_cache(maxsize=None)
-def make_eval_heads(mc: ModelConfig):
-    """jit(vmap over runs) of ``head_accuracy``."""
-    return jax.jit(vmap_leading(functools.partial(head_accuracy, mc), (0, None, None)))
+def make_eval_hops(mc: ModelConfig):
+    """jit(vmap over runs) of ``validation_accuracies``."""
+    return jax.jit(vmap_leading(functools.partial(validation_accuracies, mc), (0, None, None, None)))
