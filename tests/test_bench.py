@@ -78,6 +78,7 @@ def test_bench_onboard_times_the_planner_beside_its_teacher(tmp_path):
             bench_onboard(weights=str(tmp_path / "w.npz"), **{flag: 2})
 
 
+@pytest.mark.slow  # two worker processes, each compiling the expert: ~50 s
 def test_bench_expert_workers_run_their_shares_side_by_side():
     """Two single-threaded worker processes: each compiles, then both run their share of the
     episodes together; the rate is all episodes over the slower worker's time."""

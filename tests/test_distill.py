@@ -148,13 +148,11 @@ def test_distill_command_names_a_bad_teacher(tiny_corpus, tmp_path, capsys):
 
 def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_layers(tiny_corpus, teacher, tmp_path, capsys):
     """``--noise-layers``: the student's noise model keeps some of its teacher's layers (first
-    and last, evenly spaced between), trains, resumes exactly, and its card's command says so;
-    more layers than the teacher's, or another width, is refused."""
+    and last, evenly spaced between); more layers than the teacher's, or another width, is
+    refused. (The slow test below trains such a student.)"""
     from dare_jax.core.model_config import student_layers
-    from dare_jax.model.planner import load_dare
     from dare_jax.model.policy import thin_params
-    from dare_jax.onboard.planner import OnboardPlanner
-    from dare_jax.train.weights import load_run_params, load_weights
+    from dare_jax.train.weights import load_weights
 
     assert student_layers(4, 2) == [0, 3] and student_layers(8, 3) == [0, 4, 7] and student_layers(5, 5) == [0, 1, 2, 3, 4]
     assert student_layers(4, 1) == [0]
@@ -170,7 +168,20 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
             np.testing.assert_array_equal(a, b)
     with pytest.raises(DareError, match="noise_d"):
         thin_params(tparams, tmc, dataclasses.replace(tmc, noise_d=2 * tmc.noise_d))
+    rc, err = _cli(capsys, "distill", teacher, "--data", tiny_corpus, "--out", tmp_path / "more", "--config", "test",
+                   "--noise-layers", "3")
+    assert rc != 0 and "Traceback" not in err and "--noise-layers 3" in err
 
+
+@pytest.mark.slow  # three distillation runs of their own compile and an export: ~20 s
+def test_a_student_with_fewer_noise_layers_trains_resumes_exactly_and_exports(tiny_corpus, teacher, tmp_path, capsys):
+    """A one-layer noise model student trains (its encoder frozen), resumes exactly, exports
+    to both planners, and its card's command and cell say how it started."""
+    from dare_jax.model.planner import load_dare
+    from dare_jax.onboard.planner import OnboardPlanner
+    from dare_jax.train.weights import load_run_params, load_weights
+
+    tmc, tparams, _ = load_weights(teacher, TINY)
     fast = {**FAST, "noise_layers": 1}
     run = tmp_path / "thin"
     train("test", [tiny_corpus], [RunSpec(run, 0, 1e-3)], steps=STEPS, overrides=fast, progress=False,
@@ -196,10 +207,6 @@ def test_a_student_with_fewer_noise_layers_starts_from_evenly_spaced_teacher_lay
     card = out.with_suffix(".md").read_text()
     assert "--teacher-steps 5 --noise-layers 1 --data" in card and "its 1 noise-model layer started as the teacher's layer 0 of 2" in card
     assert "noise model x 1 layer," in card
-
-    rc, err = _cli(capsys, "distill", teacher, "--data", tiny_corpus, "--out", tmp_path / "more", "--config", "test",
-                   "--noise-layers", "3")
-    assert rc != 0 and "Traceback" not in err and "--noise-layers 3" in err
 
 
 def test_a_student_with_fewer_encoder_layers_trains_its_encoder(tiny_corpus, teacher, tmp_path, capsys):

@@ -323,9 +323,10 @@ def test_belief_bits_equal_the_dense_observer_table():
         return belief_bits(state, TINY), pack_bits(dense_cover(node, sees, TINY.n_nodes, width))
 
     step = jax.jit(lambda s: E.step(s, nearest_act((), s)[0], TINY)[0])
+    reset = jax.jit(E.reset, static_argnums=3)  # jitted: eager, each call dispatches every op
     counts = set()
     for m in range(2):
-        state = E.reset(jax.random.PRNGKey(m), jnp.asarray(free[m]), jnp.asarray(start[m]), TINY)
+        state = reset(jax.random.PRNGKey(m), jnp.asarray(free[m]), jnp.asarray(start[m]), TINY)
         for _ in range(6):
             got, want = both(state)
             np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
