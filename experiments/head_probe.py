@@ -177,10 +177,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--features", type=Path)
     a = p.parse_args(argv)
-    for flag, v in (("--train", a.train), ("--val", a.val), ("--steps", a.steps), ("--hidden", a.hidden)):
-        if v < (PACK if flag in ("--train", "--val") else 1):
-            print(f"head_probe.py: error: {flag} must be >= {PACK if flag in ('--train', '--val') else 1}, got {v}",
-                  file=sys.stderr)
+    for flag, v, least in (("--train", a.train, PACK), ("--val", a.val, PACK), ("--steps", a.steps, 1),
+                           ("--hidden", a.hidden, 1)):
+        if v < least:
+            print(f"head_probe.py: error: {flag} must be >= {least}, got {v}", file=sys.stderr)
             return 1
     if not np.isfinite(a.weight_decay) or a.weight_decay < 0:
         print(f"head_probe.py: error: --weight-decay must be >= 0, got {a.weight_decay}", file=sys.stderr)
