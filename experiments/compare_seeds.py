@@ -6,10 +6,11 @@
 Each side is one or more ``dare-jax evaluate`` runs of a planner on the same maps with
 different ``--seed`` (the seed varies only the policy's sampling; starts come from the map
 files): ``--planner`` on side A and on side B, unless ``--vs-planner`` names B's (e.g.
-``--vs-planner tare``: DARE against TARE Local, each averaged over its own seeds). Every map's distance is averaged over that side's seeds, then the two sides are
-compared map by map (``stats.seed_averaged_comparison``). Prints JSON: both sides' seed-by-seed
-means (their spread is the noise of a single evaluation), the mean difference A - B with its
-standard error, A's win rate and the one-tailed p of "A shorter".
+``--vs-planner tare``: DARE against TARE Local, each averaged over its own seeds). Every
+map's distance is averaged over that side's seeds, then the two sides are compared map by
+map (``stats.seed_averaged_comparison``). Prints JSON: both sides' seed-by-seed means (their
+spread is the noise of a single evaluation), the mean difference A - B with its standard
+error, A's win rate and the one-tailed p of "A shorter".
 """
 
 from __future__ import annotations
@@ -66,7 +67,8 @@ def main(argv: list[str]) -> None:
     maps_b, b = distances(b_files, vs_planner)
     if maps_a != maps_b:
         raise SystemExit("the two sides were evaluated on different maps")
-    out = {"planner": planner, **({"vs_planner": vs_planner} if vs_planner != planner else {}), "maps": len(maps_a), "a": [str(f) for f in a_files], "b": [str(f) for f in b_files],
+    out = {"planner": planner, **({"vs_planner": vs_planner} if vs_planner != planner else {}),
+           "maps": len(maps_a), "a": [str(f) for f in a_files], "b": [str(f) for f in b_files],
            **seed_averaged_comparison(a, b)}
     print(json.dumps(out, indent=1))
 

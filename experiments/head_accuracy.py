@@ -24,8 +24,8 @@ from dare_jax.core.errors import DareError
 from dare_jax.data.reader import CorpusReader
 from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.train.data import pack_batch
-from dare_jax.train.loop import corpus_config
-from dare_jax.train.step import head_accuracy, hop_accuracy
+from dare_jax.train.loop import corpus_config, read_run_config
+from dare_jax.train.step import validation_accuracies
 from dare_jax.train.weights import load_run_params
 
 
@@ -34,16 +34,15 @@ def accuracies(run: Path, data: list[Path], n: int = 384, seed: int = 0, which: 
     mc, params, info = load_run_params(run, cfg, which=which)
     if not mc.hop_loss > 0:
         raise DareError(f"{run} was trained without the hop head (hop_loss 0): nothing to compare")
-    reader = CorpusReader(data, cfg, "val", 0.05, pad_end=True)
+    reader = CorpusReader(data, cfg, "val", read_run_config(run)[1].val_fraction, pad_end=True)
     if len(reader) < n:
         raise DareError(f"the validation split holds {len(reader)} samples, fewer than --n {n}")
     b = reader.samples(np.random.default_rng(seed).choice(len(reader), n, replace=False))
     packs, actions = pack_batch(b, cfg, 1, 32)
     g = FlatGraph(**jax.tree_util.tree_map(jnp.asarray, packs))
-    a = jnp.asarray(actions)
+    hop, head = validation_accuracies(mc, params, g, jnp.asarray(actions), jax.random.key(seed))  # one encoding
     return {"run": str(run), "step": info["step"], "samples": n,
-            "diffusion_hop_accuracy": round(float(hop_accuracy(mc, params, g, a, jax.random.key(seed))), 4),
-            "head_hop_accuracy": round(float(head_accuracy(mc, params, g, a)), 4)}
+            "diffusion_hop_accuracy": round(float(hop), 4), "head_hop_accuracy": round(float(head), 4)}
 
 
 def main(argv: list[str]) -> int:

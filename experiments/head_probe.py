@@ -40,7 +40,8 @@ from dare_jax.data.reader import CorpusReader
 from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.model.policy import DarePolicy, decode_hops, hop_radius
 from dare_jax.train.data import pack_batch
-from dare_jax.train.loop import corpus_config
+from dare_jax.runs.checkpoints import manager
+from dare_jax.train.loop import corpus_config, read_run_config
 from dare_jax.train.weights import load_run_params
 
 PACK = 32  # samples per encoded pack
@@ -51,6 +52,7 @@ def extract(run: Path, data: list[Path], n_train: int, n_val: int, seed: int) ->
     """{train_*/val_* arrays of FIELDS, "step"}: the frozen encoder's features of the samples."""
     cfg, _ = corpus_config(data)
     mc, params, info = load_run_params(run, cfg, which="latest")
+    tc = read_run_config(run)[1]  # the run's validation split, and its pack sizes (few shapes, few compiles)
     if not mc.hop_loss > 0:
         raise DareError(f"{run} was trained without the hop head (hop_loss 0): nothing to compare with")
     model = DarePolicy(mc)
@@ -64,20 +66,22 @@ def extract(run: Path, data: list[Path], n_train: int, n_val: int, seed: int) ->
         b = a.shape[0]
         robot = g.robot.reshape(b, mc.obs_horizon)[:, -1]  # the current observation's robot row
         feat = r.reshape(b, mc.obs_horizon, -1)[:, -1]
-        slots = h[jnp.clip(g.nbr[robot], 0, h.shape[0] - 1)]  # [b, K, d]
+        edge = g.edge[robot]
+        slots = h[jnp.clip(g.nbr[robot], 0, h.shape[0] - 1)]
+        slots = jnp.where(edge[..., None], slots, 0.0)  # [b, K, d], zero off the edges
         label = decode_hops(a[:, mc.obs_horizon - 1], hop_radius(mc))
         head = model.apply({"params": params}, feat, method=DarePolicy.hop_logits)
-        return feat, slots, g.edge[robot], label, head
+        return feat, slots, edge, label, head
 
     out = {"step": info["step"]}
     for split, n, s in (("train", n_train, seed), ("val", n_val, seed + 1)):
-        reader = CorpusReader(data, cfg, split, 0.05, pad_end=True)
+        reader = CorpusReader(data, cfg, split, tc.val_fraction, pad_end=True)
         if len(reader) < n:
             raise DareError(f"the {split} split holds {len(reader)} samples, fewer than --{split} {n}")
         idx = np.random.default_rng(s).choice(len(reader), n, replace=False)
         parts = []
         for i in range(0, n - n % PACK, PACK):
-            packs, actions = pack_batch(reader.samples(idx[i:i + PACK]), cfg, 1, 32)
+            packs, actions = pack_batch(reader.samples(idx[i:i + PACK]), cfg, 1, tc.node_bucket)
             g = FlatGraph(**jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), packs))
             parts.append([np.asarray(x) for x in one(g, jnp.asarray(actions[0]))])
         for name, x in zip(FIELDS, zip(*parts)):
@@ -140,9 +144,8 @@ def fit(kind: str, f: dict, steps: int, weight_decay: float, hidden: int, seed: 
 
 
 def latest_step(run: Path) -> int | None:
-    """The step of RUN's latest checkpoint (its checkpoint folders are named by step)."""
-    steps = [int(p.name) for p in (Path(run) / "checkpoints").glob("*") if p.name.isdigit()]
-    return max(steps, default=None)
+    """The step of RUN's latest checkpoint."""
+    return manager(run, read_run_config(run)[1].keep_best).latest_step()
 
 
 def probe(run: Path, data: list[Path], n_train: int = 12800, n_val: int = 1280, steps: int = 3000,
