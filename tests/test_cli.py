@@ -556,3 +556,40 @@ def test_export_names_a_reproduce_file_it_cannot_use(capsys, tmp_path):
         lines = err.strip().splitlines()
         assert rc == 1 and len(lines) == 1 and lines[0].startswith(f"dare-jax: error: --reproduce {tmp_path / f}: {says}")
     assert not (tmp_path / "w.npz").exists()
+
+
+def test_recipe_keeps_the_time_of_a_step_cut_off_with_the_host(tmp_path):
+    """A step killed with everything (a host stop: no row of its own) leaves its heartbeat,
+    which becomes its "cut off" row in times.tsv when the recipe runs again; the rerun's own
+    row follows, and a bad heartbeat period is one line."""
+    import signal
+    import subprocess
+    import time
+
+    fake = tmp_path / "dare-jax"
+    fake.write_text("#!/usr/bin/env bash\n[[ -e $FAKE_FAIL ]] && exit 3\nsleep 600\n")
+    fake.chmod(0o755)
+    (tmp_path / "maps").mkdir()
+    r = tmp_path / "r"
+    env = {**os.environ, "DARE_JAX": str(fake), "DARE_MAPS_DIR": str(tmp_path / "maps"), "DARE_RECIPE_BEAT": "1",
+           "FAKE_FAIL": str(tmp_path / "fail")}
+    p = subprocess.Popen(["bash", str(RECIPE), str(r)], env=env, start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    heart = r / "running" / "corpus"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (heart.is_file() and int(heart.read_text() or 0) >= 2):
+        time.sleep(0.2)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not (r / "times.tsv").exists()
+    beat = int(heart.read_text())
+    assert beat >= 2
+    (tmp_path / "fail").touch()
+    rc = subprocess.run(["bash", str(RECIPE), str(r)], env=env, capture_output=True, text=True).returncode
+    assert rc == 3
+    rows = [line.split("\t") for line in (r / "times.tsv").read_text().splitlines()]
+    assert rows == [["corpus", str(beat), "cut off"], ["corpus", "0", "stopped (3)"]], rows
+    assert not heart.exists()
+    bad = subprocess.run(["bash", str(RECIPE), str(r)], env={**env, "DARE_RECIPE_BEAT": "0.5"},
+                         capture_output=True, text=True)
+    assert bad.returncode == 1 and bad.stderr.strip() == "dare_cpu.sh: DARE_RECIPE_BEAT 0.5 is not a whole number of seconds"

@@ -9,7 +9,9 @@
 # repository. The recipe is resumable: run the same line again after a stop and it skips the
 # steps that finished and continues the one that stopped (corpora and trainings resume
 # exactly where they were saved). Each run of a step, finished or stopped, appends its wall
-# time to FOLDER/times.tsv; the last line printed is their total.
+# time to FOLDER/times.tsv; the last line printed is their total. A step cut off with the
+# host (power, reboot) writes no row itself: its heartbeat (FOLDER/running/, every
+# DARE_RECIPE_BEAT seconds, default 60) becomes its row, "cut off", when the recipe resumes.
 #
 # The settings are those the studies in docs/experiments measured (diffusion-batch.md,
 # hop-loss.md, dagger.md, distillation.md). The corpora leave out the first 200 train maps: the stand-ins
@@ -26,7 +28,9 @@ R=${1:?usage: experiments/recipes/dare_cpu.sh FOLDER (rerun the same line to res
 M=${DARE_MAPS_DIR:-../shared/dare_maps/train}
 DARE=${DARE_JAX:-dare-jax}
 DRY=${DARE_RECIPE_DRY_RUN:-}
+BEAT=${DARE_RECIPE_BEAT:-60}
 
+[[ $BEAT =~ ^[1-9][0-9]*$ ]] || { echo "dare_cpu.sh: DARE_RECIPE_BEAT $BEAT is not a whole number of seconds" >&2; exit 1; }
 if [[ -z $DRY ]]; then
     [[ -d $M ]] || { echo "dare_cpu.sh: DARE_MAPS_DIR $M is not a folder of maps" >&2; exit 1; }
     mkdir -p "$R/done" "$R/weights"
@@ -47,11 +51,25 @@ step() {
         echo "recipe: $name already done"
         return
     fi
+    # a run of this step cut off with the host (no row written) left its last heartbeat: its row
+    if [[ -s $R/running/$name ]]; then
+        printf '%s\t%d\t%s\n' "$name" "$(< "$R/running/$name")" "cut off" >> "$R/times.tsv"
+    fi
+    mkdir -p "$R/running"
+    echo 0 > "$R/running/$name"
+    # the heartbeat: the step's time so far, every BEAT seconds, while the recipe lives
+    (while sleep "$BEAT" && kill -0 $$ 2> /dev/null; do
+        echo $((SECONDS - t0)) > "$R/running/$name.new" && mv "$R/running/$name.new" "$R/running/$name"
+    done) &
+    local beat=$!
     echo "recipe: $name: dare-jax $*"
     local rc=0
     "$DARE" "$@" || rc=$?
+    kill $beat 2> /dev/null || true
+    wait $beat 2> /dev/null || true
     printf '%s\t%d\t%s\n' "$name" $((SECONDS - t0)) "$([[ $rc == 0 ]] && echo done || echo "stopped ($rc)")" \
         >> "$R/times.tsv"
+    rm -f "$R/running/$name"
     [[ $rc == 0 ]] || exit "$rc"
     touch "$R/done/$name"
 }
