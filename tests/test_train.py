@@ -366,6 +366,50 @@ def test_majority_vote_takes_the_most_common_hop_earliest_on_ties():
     assert int(majority(jnp.array([2, 4, 6, 6]), 25)) == 2
 
 
+def test_closed_loop_checks_default_to_the_one_map_source_of_the_corpora():
+    """Without ``--rollout-maps`` the checks run on the corpora's map source past the maps
+    they left out, also for a corpus merged from worker parts (whose metas differ in their
+    shard) and for several corpora on one source; corpora on two sources, or one without a
+    source, get no default."""
+    from dare_jax.train.loop import default_rollout_maps
+
+    def part(shard, maps="m/train", skip=200):
+        return {"maps": maps, "skip_maps": skip, "shard": shard}
+
+    workers = {"meta": {"merged": [{"corpus": "a", "meta": part("0/2")}, {"corpus": "b", "meta": part("1/2")}]}}
+    one = {"meta": part(None)}
+    assert default_rollout_maps([one]) == "m/train@200"
+    assert default_rollout_maps([workers]) == "m/train@200"
+    assert default_rollout_maps([workers, one, {"meta": {"merged": [{"meta": workers["meta"]}]}}]) == "m/train@200"
+    assert default_rollout_maps([{"meta": {"maps": "generated:64:0", "skip_maps": 3}}]) == "generated:64:0"
+    assert default_rollout_maps([one, {"meta": part(None, skip=100)}]) is None
+    assert default_rollout_maps([one, {"meta": part(None, maps="other")}]) is None
+    assert default_rollout_maps([{"meta": {"merged": [{"meta": part("0/2")}, {"meta": {}}]}}]) is None
+    assert default_rollout_maps([{"meta": {}}]) is None
+
+
+def test_checks_asked_for_without_maps_to_run_on_are_said(tmp_path, capsys):
+    """``rollout_every`` on corpora that name no map source (and no ``--rollout-maps``): one
+    line on stderr says that no checks run and how to name maps; none when the maps are named."""
+    from dare_jax.data.store import CorpusWriter
+    from dare_jax.data.synthetic import synthetic_episode
+    from dare_jax.train.loop import prepare_runs
+
+    data = tmp_path / "nomaps"
+    with CorpusWriter(data, TINY, {"producer": "tests"}, 8) as w:
+        for i in range(4):
+            w.add(synthetic_episode(TINY, i, steps=30, seed=i))
+    over = {**FAST, "rollout_every": 2}
+    plan = prepare_runs("test", [data], [RunSpec(tmp_path / "a", 0, 1e-3)], steps=4, resume=False, overrides=over,
+                        init=None, rollout_maps=None)
+    assert plan.roll_maps is None
+    assert capsys.readouterr().err.strip() == ("dare-jax: no closed-loop checks (every 2 steps): the corpora name no "
+                                               "single map source; --rollout-maps MAPS names one")
+    plan = prepare_runs("test", [data], [RunSpec(tmp_path / "b", 0, 1e-3)], steps=4, resume=False, overrides=over,
+                        init=None, rollout_maps="generated:2:0")
+    assert plan.roll_maps == "generated:2:0" and capsys.readouterr().err == ""
+
+
 @pytest.mark.slow  # a vmapped group of four runs: its own compile, ~2 min
 def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path, full_run):
     from dare_jax.train.sweep import run_sweep

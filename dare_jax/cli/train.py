@@ -57,7 +57,7 @@ def train(data: list[Path], out: Path, config: Preset = "cpu", steps: int | None
         lr: peak learning rate (unset: the preset's).
         batch: samples per step (unset: the preset's).
         stop_at: end this session at step N of the ``--steps`` schedule (resume later).
-        rollout_maps: maps of the closed-loop checks during training (default: generated maps).
+        rollout_maps: maps of the closed-loop checks during training (default: the corpora's, past the maps they left out).
         rollout_every: steps between closed-loop checks (0: none; default: the preset's).
         set: FIELD=VALUE overrides of model or training config fields.
         init: start from these weights (an exported .npz or a RUN folder).
@@ -128,7 +128,7 @@ def distill(teacher: tyro.conf.Positional[Annotated[str, tyro.conf.arg(metavar="
         lr: peak learning rate (unset: the preset's).
         batch: samples per step (unset: the preset's).
         stop_at: end this session at step N of the ``--steps`` schedule (resume later).
-        rollout_maps: maps of the closed-loop checks during training (default: the corpus's).
+        rollout_maps: maps of the closed-loop checks during training (default: the corpora's, past the maps they left out).
         rollout_every: steps between closed-loop checks (0: none; default: the preset's).
         set: FIELD=VALUE overrides of training config fields.
     """

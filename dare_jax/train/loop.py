@@ -229,14 +229,23 @@ def closed_loop(mc: ModelConfig, cfg: EnvConfig, params, maps: str, n: int, seed
             "rollout_success": float(done.mean()), "rollout_episodes": len(names)}
 
 
-def default_rollout_maps(manifests: list[dict]) -> str | None:
-    meta = manifests[0].get("meta", {})
+def _map_sources(meta: dict) -> list[str | None]:
+    """The map source of a corpus's meta ("MAPS@SKIP", a ``generated:`` spec, or None), one per
+    part of a merged corpus (``demos --workers``, ``merge_corpora``), recursively."""
+    if "merged" in meta:
+        return [s for part in meta["merged"] for s in _map_sources(part.get("meta", {}))]
     maps = meta.get("maps")
     if not maps:
-        return None
-    if str(maps).startswith("generated:"):
-        return maps
-    return f"{maps}@{int(meta.get('skip_maps', 0))}"
+        return [None]
+    return [str(maps) if str(maps).startswith("generated:") else f"{maps}@{int(meta.get('skip_maps', 0))}"]
+
+
+def default_rollout_maps(manifests: list[dict]) -> str | None:
+    """The maps of the closed-loop checks when none are named: the one map source that every
+    corpus (every part of a merged one too) was generated on, past the maps it left out; None
+    when they name none or several."""
+    sources = {s for m in manifests for s in _map_sources(m.get("meta", {}))}
+    return sources.pop() if len(sources) == 1 and None not in sources else None
 
 
 def device_putter(shard):
@@ -438,6 +447,9 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
             want["teacher"] = {"path": tea.path, "sha256": file_sha256(Path(tea.path)), "model": tea.mc.to_dict()}
         prepare_run_folder(r.out, want, resume)
     roll_maps = rollout_maps if rollout_maps is not None else default_rollout_maps(manifests)
+    if tc.rollout_every and roll_maps is None and is_primary():
+        print(f"dare-jax: no closed-loop checks (every {tc.rollout_every} steps): the corpora name no single map "
+              "source; --rollout-maps MAPS names one", file=sys.stderr, flush=True)
     return Plan(config, mc, tc, cfg, data, manifests, train_r, val_r, n_dev, roll_maps, tea)
 
 
