@@ -102,6 +102,15 @@ def new_manifest(cfg: EnvConfig, meta: dict) -> dict:
             "totals": {"shards": 0, "episodes": 0, "steps": 0, "failed": 0}}
 
 
+def part_metas(meta: dict) -> list[dict]:
+    """A manifest meta's producer metas: itself, or for a merged corpus (``demos --workers``,
+    ``merge_corpora``: ``{"merged": [{"corpus": PATH, "meta": META}, ...]}``) its parts'
+    metas, recursively, in order."""
+    if "merged" not in meta:
+        return [meta]
+    return [m for part in meta["merged"] for m in part_metas(part.get("meta", {}))]
+
+
 def load_manifest(path: Path) -> dict:
     if not path.is_dir():
         raise DareError(f"corpus {path}: no such directory")

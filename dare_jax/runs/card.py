@@ -10,7 +10,7 @@ from pathlib import Path
 from dare_jax.core.errors import DareError
 from dare_jax.core.model_config import THIN_ENCODER_FEATURES, student_layers
 from dare_jax.data.info import corpus_info
-from dare_jax.data.manifest import DEMOS_LEGACY_BATCH
+from dare_jax.data.manifest import DEMOS_LEGACY_BATCH, part_metas
 
 
 def training_time(run: Path, gap_s: float = 600.0) -> dict:
@@ -105,8 +105,7 @@ def _train_command(cfg: dict, run) -> str:
 
 def _corpus_meta(meta: dict) -> dict:
     """A corpus manifest's meta; a merged corpus (``demos --workers``) speaks through its first part."""
-    parts = meta.get("merged")
-    return dict(parts[0].get("meta", {})) if parts else meta
+    return dict(part_metas(meta)[0]) if meta.get("merged") else meta
 
 
 def _demos_command(path: str, meta: dict) -> str:

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.core.model_config import THIN_ENCODER_FEATURES, ModelConfig, TrainConfig, preset
-from dare_jax.data.manifest import as_paths, load_many
+from dare_jax.data.manifest import as_paths, load_many, part_metas
 from dare_jax.data.reader import CorpusReader, is_val_episode
 from dare_jax.model.graph_batch import FlatGraph
 from dare_jax.model.policy import count_params, init_params, thin_params
@@ -229,22 +229,19 @@ def closed_loop(mc: ModelConfig, cfg: EnvConfig, params, maps: str, n: int, seed
             "rollout_success": float(done.mean()), "rollout_episodes": len(names)}
 
 
-def _map_sources(meta: dict) -> list[str | None]:
-    """The map source of a corpus's meta ("MAPS@SKIP", a ``generated:`` spec, or None), one per
-    part of a merged corpus (``demos --workers``, ``merge_corpora``), recursively."""
-    if "merged" in meta:
-        return [s for part in meta["merged"] for s in _map_sources(part.get("meta", {}))]
+def _map_source(meta: dict) -> str | None:
+    """A producer meta's map source: "MAPS@SKIP", a ``generated:`` spec, or None."""
     maps = meta.get("maps")
     if not maps:
-        return [None]
-    return [str(maps) if str(maps).startswith("generated:") else f"{maps}@{int(meta.get('skip_maps', 0))}"]
+        return None
+    return str(maps) if str(maps).startswith("generated:") else f"{maps}@{int(meta.get('skip_maps', 0))}"
 
 
 def default_rollout_maps(manifests: list[dict]) -> str | None:
     """The maps of the closed-loop checks when none are named: the one map source that every
     corpus (every part of a merged one too) was generated on, past the maps it left out; None
     when they name none or several."""
-    sources = {s for m in manifests for s in _map_sources(m.get("meta", {}))}
+    sources = {_map_source(p) for m in manifests for p in part_metas(m.get("meta", {}))}
     return sources.pop() if len(sources) == 1 and None not in sources else None
 
 
