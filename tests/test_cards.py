@@ -47,6 +47,30 @@ def test_provenance_comes_from_the_manifests():
         "ground-truth planner on maps/set-a, first 7 maps left out, the maps' starts; written by tests"
 
 
+def test_the_authors_maps_folder_is_named_by_its_variable_not_its_path(tmp_path, monkeypatch):
+    """Cards and evaluation tables print the authors' maps folder as ``$DARE_MAPS_DIR``,
+    however its path is spelled (absolute, relative, through a link); any other maps as given."""
+    from dare_jax.evaluation.report import markdown_table
+    from dare_jax.maps.sources import shown_maps
+
+    maps = tmp_path / "shared" / "train"
+    maps.mkdir(parents=True)
+    (tmp_path / "link").symlink_to(maps)
+    other = tmp_path / "other"
+    other.mkdir()
+    monkeypatch.setenv("DARE_MAPS_DIR", str(maps))
+    monkeypatch.chdir(tmp_path)
+    for spelling in (str(maps), "shared/train", "./shared/../shared/train", "link"):
+        assert shown_maps(spelling) == "$DARE_MAPS_DIR", spelling
+    for spec in (str(other), "nowhere", "generated:4:0"):
+        assert shown_maps(spec) == spec
+    assert provenance([{**DEMOS_META, "maps": "link"}]).startswith("ground-truth planner on $DARE_MAPS_DIR, first 7")
+    results = {"config": {"maps": str(maps), "n_maps": 2, "max_steps": 256, "seed": 0, "skip_maps": 100},
+               "planners": {}, "comparisons": {}}
+    assert markdown_table(results, None).splitlines()[0] == \
+        "Maps: `$DARE_MAPS_DIR` (2 maps after its first 100), step cap 256, seed 0."
+
+
 def test_card_of_a_run_whose_check_finished_no_episode(tmp_path):
     corpus = _corpus(tmp_path / "corpus", DEMOS_META)
     # RunLog writes non-finite numbers as null: no episode finished, no validation split

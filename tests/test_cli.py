@@ -501,7 +501,9 @@ def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, s
         made.add(str(args["out"]))
     # the last two exports rewrite the two files' cards: their evaluation and the recipe as their Reproduce
     assert [str(c[1]["out"]) for c in calls[-2:]] == [str(calls[5][1]["out"]), str(calls[7][1]["out"])]
-    assert {str(c[1]["reproduce"]) for c in calls[-2:]} == {str(tmp_path / "r" / "reproduce.md")}
+    assert {str(c[1]["reproduce"]) for c in calls[-2:]} == {"reproduce.md"}  # the paths are FOLDER's own
+    values = [str(v) for _, args in calls for a in args.values() for v in (a if isinstance(a, (list, tuple)) else [a])]
+    assert not [v for v in values if v.startswith(str(tmp_path))], values
     capsys.readouterr()
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from dare_jax.evaluation.stats import gap, paired_comparison
+from dare_jax.maps.sources import shown_maps
 
 
 def _dist(results, name):
@@ -46,7 +47,7 @@ def markdown_table(results: dict, versus: str | None = None) -> str:
     opt = p.get("optimal", {}).get("mean_m")
     versus, comp = comparisons(results, versus)
     cfg = results["config"]
-    lines = [f"Maps: `{cfg['maps']}` ({cfg['n_maps']} maps{_after_skip(cfg)}), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
+    lines = [f"Maps: `{shown_maps(str(cfg['maps']))}` ({cfg['n_maps']} maps{_after_skip(cfg)}), step cap {cfg['max_steps']}, seed {cfg['seed']}.", ""]
     head = "| planner | distance (m) | success | steps | gap to optimal | paper (m) |"
     sep = "|---|---|---|---|---|---|"
     if versus:
@@ -99,7 +100,7 @@ def bar_chart(results: dict, path: Path) -> None:
                         textcoords="offset points", ha="center", fontsize=7, color="#b03030")
     ax.set_xticks(x, names)
     ax.set_ylabel("travel distance to finish (m)")
-    ax.set_title(f"{results['config']['n_maps']} maps: {results['config']['maps']}"
+    ax.set_title(f"{results['config']['n_maps']} maps: {shown_maps(str(results['config']['maps']))}"
                  f"{_after_skip(results['config'])}, step cap {results['config']['max_steps']}", fontsize=9)
     ax.legend(fontsize=8)
     rate = [100 * p[n]["success_rate"] for n in names]

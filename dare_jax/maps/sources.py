@@ -25,6 +25,18 @@ def dare_maps_dir() -> Path:
     return Path(__file__).resolve().parents[2].parent / "shared" / "dare_maps" / "train"
 
 
+def shown_maps(spec: str) -> str:
+    """A maps spec as tables and model cards print it: ``$DARE_MAPS_DIR`` when it is the
+    authors' maps folder (``dare_maps_dir``, by whatever path it was named), else as given,
+    so that what is written names no folder of the machine it was made on."""
+    if spec.startswith("generated:"):
+        return spec
+    try:
+        return f"${DARE_MAPS_ENV}" if os.path.samefile(spec, dare_maps_dir()) else spec
+    except OSError:  # either does not exist (here)
+        return spec
+
+
 def resolve_maps(spec: str, cfg: EnvConfig, limit: int | None = None, skip: int = 0):
     """-> (names list[str], free bool[B, H, W], start int32[B, 2]) as NumPy arrays: the maps
     of ``spec`` after leaving out the first ``skip`` (in file-name order: the first 100 DARE

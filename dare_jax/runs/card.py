@@ -11,6 +11,7 @@ from dare_jax.core.errors import DareError
 from dare_jax.core.model_config import THIN_ENCODER_FEATURES, student_layers
 from dare_jax.data.info import corpus_info
 from dare_jax.data.manifest import DEMOS_LEGACY_BATCH, part_metas
+from dare_jax.maps.sources import shown_maps
 
 
 def training_time(run: Path, gap_s: float = 600.0) -> dict:
@@ -116,7 +117,7 @@ def _demos_command(path: str, meta: dict) -> str:
         meta.pop("shard", None)
     if meta.get("producer") != "dare_jax.data.demos":
         return f"# {path}: written by {meta.get('producer', 'an unknown producer')}"
-    cmd = (f"dare-jax demos --maps {meta['maps']} --skip-maps {meta.get('skip_maps', 0)} "
+    cmd = (f"dare-jax demos --maps {shown_maps(str(meta['maps']))} --skip-maps {meta.get('skip_maps', 0)} "
            f"--episodes {meta['episodes']} --seed {meta['seed']} --max-steps {meta['max_steps']} "
            f"--batch {meta.get('batch', DEMOS_LEGACY_BATCH)}")
     if not meta.get("random_start", True):
@@ -179,7 +180,7 @@ def provenance(metas: list[dict]) -> str:
             planner = "ground-truth planner" if m.get("planner", "optimal") == "optimal" else f"planner {m['planner']}"
             skip = int(m.get("skip_maps") or 0)
             limit = m.get("limit_maps")
-            text = (f"{planner} on {m.get('maps', 'unknown maps')}"
+            text = (f"{planner} on {shown_maps(str(m['maps'])) if m.get('maps') else 'unknown maps'}"
                     + (f", first {skip} maps left out" if skip else "")
                     + (f", {limit} maps" if limit else "")
                     + (", random starts" if m.get("random_start", True) else ", the maps' starts")

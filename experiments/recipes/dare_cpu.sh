@@ -6,7 +6,8 @@
 #   experiments/recipes/dare_cpu.sh FOLDER
 #
 # FOLDER holds everything the recipe writes (corpora/, runs/, weights/, eval/); keep it outside the
-# repository. The recipe is resumable: run the same line again after a stop and it skips the
+# repository. The steps run inside it: the paths of the commands (and of the dry run's print) are
+# relative to FOLDER. The recipe is resumable: run the same line again after a stop and it skips the
 # steps that finished and continues the one that stopped (corpora and trainings resume
 # exactly where they were saved). Each run of a step, finished or stopped, appends its wall
 # time to FOLDER/times.tsv; the last line printed is their total. A step cut off with the
@@ -34,6 +35,13 @@ BEAT=${DARE_RECIPE_BEAT:-60}
 if [[ -z $DRY ]]; then
     [[ -d $M ]] || { echo "dare_cpu.sh: DARE_MAPS_DIR $M is not a folder of maps" >&2; exit 1; }
     mkdir -p "$R/done" "$R/weights"
+    # the steps run inside FOLDER, on paths relative to it (so the cards name no folder of this
+    # machine); the maps by their absolute path, which tables and cards print as $DARE_MAPS_DIR
+    M=$(cd "$M" && pwd)
+    export DARE_MAPS_DIR=$M
+    [[ $DARE == */* ]] && DARE=$(cd "$(dirname "$DARE")" && pwd)/$(basename "$DARE")
+    R=$(cd "$R" && pwd)
+    cd "$R"
 fi
 
 # a stop signal waits for the running command (which saves and exits), so its row is written
@@ -89,33 +97,33 @@ TRAIN_SET="prediction=sample augment=true diffusion_batch=4 hop_loss=0.1"
 
 # 1. the ground-truth corpus: 2400 episodes on train maps 201-4000, random starts
 step corpus demos --maps "$M" --skip-maps 200 --episodes $EPISODES --seed 0 --max-steps 256 --workers $WORKERS \
-    --out "$R/corpora/expert"
+    --out "corpora/expert"
 # 2. behaviour cloning from scratch: 16000 steps of 64 samples, four diffusion draws a sample,
 #    the hop head's cross-entropy at weight 0.1
-step bc train --data "$R/corpora/expert" --out "$R/runs/bc" --config $CONFIG --seed 0 --steps $BC_STEPS \
+step bc train --data "corpora/expert" --out "runs/bc" --config $CONFIG --seed 0 --steps $BC_STEPS \
     --rollout-every $BC_CHECKS --resume --set $TRAIN_SET
-step bc-export export "$R/runs/bc" --out "$R/weights/bc.npz" --which latest $SAMPLER
+step bc-export export "runs/bc" --out "weights/bc.npz" --which latest $SAMPLER
 # 3. one DAgger round: the cloned policy drives 1..96 steps, the ground-truth planner finishes
 #    each episode and only its steps are stored; fine-tune on both corpora
 step dagger-corpus demos --maps "$M" --skip-maps 200 --episodes $DAGGER_EPISODES --seed 1 --max-steps 256 --workers $WORKERS \
-    --first-episode 100000 --takeover "$R/weights/bc.npz" --takeover-max 96 --out "$R/corpora/dagger"
-step dagger train --data "$R/corpora/expert" "$R/corpora/dagger" --out "$R/runs/dagger" --config $CONFIG --seed 0 \
-    --steps $FT_STEPS --lr 0.00025 --rollout-every $FT_CHECKS --init "$R/weights/bc.npz" --resume \
+    --first-episode 100000 --takeover "weights/bc.npz" --takeover-max 96 --out "corpora/dagger"
+step dagger train --data "corpora/expert" "corpora/dagger" --out "runs/dagger" --config $CONFIG --seed 0 \
+    --steps $FT_STEPS --lr 0.00025 --rollout-every $FT_CHECKS --init "weights/bc.npz" --resume \
     --set $TRAIN_SET warmup_steps=50
 # 4. the teacher file, with the sampler defaults
-step teacher-export export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --which latest $SAMPLER
+step teacher-export export "runs/dagger" --out "weights/dare_cpu.npz" --which latest $SAMPLER
 # 5. the one-step student: two of the teacher's four encoder layers (trained to its features)
 #    and one of its four noise-model layers
-step distill distill "$R/weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 --encoder-layers $STUDENT_ENC \
-    --data "$R/corpora/expert" --out "$R/runs/student" --config $CONFIG --seed 0 --steps $DISTILL_STEPS --resume
-step student-export export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER
+step distill distill "weights/dare_cpu.npz" --ddim-steps 1 --teacher-steps 10 --noise-layers 1 --encoder-layers $STUDENT_ENC \
+    --data "corpora/expert" --out "runs/student" --config $CONFIG --seed 0 --steps $DISTILL_STEPS --resume
+step student-export export "runs/student" --out "weights/dare_cpu_1step.npz" --which latest $SAMPLER
 # 6. the model cards: each file on the stand-ins (train maps 1-100, seed 0) beside the
 #    weight-free planners, and this recipe, with its total time so far, as their Reproduce section
 for who in teacher student; do
-    w=$R/weights/dare_cpu.npz
-    [[ $who == student ]] && w=$R/weights/dare_cpu_1step.npz
+    w=weights/dare_cpu.npz
+    [[ $who == student ]] && w=weights/dare_cpu_1step.npz
     step $who-eval evaluate --planners dare,tare,utility,optimal --weights "dare=$w" --maps "$M" --limit $EVAL_MAPS \
-        --max-steps 256 --batch 50 --seed 0 --out "$R/eval/$who"
+        --max-steps 256 --batch 50 --seed 0 --out "eval/$who"
 done
 if [[ -z $DRY && ! -e $R/done/student-card ]]; then
     awk -F'\t' -v folder="$R" '{s += $2} END {
@@ -125,10 +133,10 @@ if [[ -z $DRY && ! -e $R/done/student-card ]]; then
         printf "DARE_MAPS_DIR=<the authors'"'"' train maps> experiments/recipes/dare_cpu.sh FOLDER\n```\n"
     }' "$R/times.tsv" > "$R/reproduce.md"
 fi
-step teacher-card export "$R/runs/dagger" --out "$R/weights/dare_cpu.npz" --which latest $SAMPLER \
-    --eval-results "$R/eval/teacher/results.json" --reproduce "$R/reproduce.md"
-step student-card export "$R/runs/student" --out "$R/weights/dare_cpu_1step.npz" --which latest $SAMPLER \
-    --eval-results "$R/eval/student/results.json" --reproduce "$R/reproduce.md"
+step teacher-card export "runs/dagger" --out "weights/dare_cpu.npz" --which latest $SAMPLER \
+    --eval-results "eval/teacher/results.json" --reproduce "reproduce.md"
+step student-card export "runs/student" --out "weights/dare_cpu_1step.npz" --which latest $SAMPLER \
+    --eval-results "eval/student/results.json" --reproduce "reproduce.md"
 
 if [[ -z $DRY ]]; then
     awk -F'\t' '{s += $2} END {printf "recipe: done; %.2f h in all (times.tsv)\n", s / 3600}' \
