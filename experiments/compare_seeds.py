@@ -1,6 +1,6 @@
 """Is weight file A really shorter than B? Paired comparison over several evaluation seeds.
 
-    .venv/bin/python experiments/compare_seeds.py [--planner dare] [--vs-planner NAME] \
+    .venv/bin/python experiments/compare_seeds.py [--planner dare] [--vs-planner NAME] [--worst N] \
         A1/results.json A2/results.json ... --vs B1/results.json B2/results.json ...
 
 Each side is one or more ``dare-jax evaluate`` runs of a planner on the same maps with
@@ -10,7 +10,8 @@ files): ``--planner`` on side A and on side B, unless ``--vs-planner`` names B's
 map's distance is averaged over that side's seeds, then the two sides are compared map by
 map (``stats.seed_averaged_comparison``). Prints JSON: both sides' seed-by-seed means (their
 spread is the noise of a single evaluation), the mean difference A - B with its standard
-error, A's win rate and the one-tailed p of "A shorter".
+error, A's win rate, the one-tailed p of "A shorter", the quantiles of the map-by-map
+difference and the maps where A is longest against B (``--worst N``, default 5).
 """
 
 from __future__ import annotations
@@ -53,6 +54,12 @@ def main(argv: list[str]) -> None:
     if "--planner" in argv:
         i = argv.index("--planner")
         planner, argv = argv[i + 1], argv[:i] + argv[i + 2:]
+    worst = 5
+    if "--worst" in argv:
+        i = argv.index("--worst")
+        if i + 1 >= len(argv) or not argv[i + 1].isdigit():
+            raise SystemExit("--worst takes a number of maps (0: none)")
+        worst, argv = int(argv[i + 1]), argv[:i] + argv[i + 2:]
     vs_planner = planner
     if "--vs-planner" in argv:
         i = argv.index("--vs-planner")
@@ -70,6 +77,8 @@ def main(argv: list[str]) -> None:
     out = {"planner": planner, **({"vs_planner": vs_planner} if vs_planner != planner else {}),
            "maps": len(maps_a), "a": [str(f) for f in a_files], "b": [str(f) for f in b_files],
            **seed_averaged_comparison(a, b)}
+    d = a.mean(0) - b.mean(0)
+    out["worst_maps_m"] = {maps_a[j]: round(float(d[j]), 1) for j in np.argsort(-d, kind="stable")[:worst]}
     print(json.dumps(out, indent=1))
 
 

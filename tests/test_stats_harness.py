@@ -44,6 +44,9 @@ def test_seed_averaged_comparison():
     assert r["p_value"] == pytest.approx(stats.ttest_rel(a.mean(0), b.mean(0), alternative="less").pvalue)
     assert r["p_value"] < 0.01 and (r["seeds_a"], r["seeds_b"]) == (3, 2)
     assert r["seed_means_a_m"] == pytest.approx(list(a.mean(1))) and r["mean_b_m"] == pytest.approx(b.mean())
+    assert r["diff_quantiles_m"]["50%"] == pytest.approx(np.median(d))
+    assert list(r["diff_quantiles_m"].values()) == sorted(r["diff_quantiles_m"].values())
+    assert r["diff_quantiles_m"]["10%"] == pytest.approx(np.percentile(d, 10))
     assert seed_averaged_comparison(a[0], b[0])["p_value"] == pytest.approx(paired_comparison(a[0], b[0])["p_value"])
     with pytest.raises(ValueError, match="same >= 2 maps"):
         seed_averaged_comparison(a, b[:, :10])
@@ -71,6 +74,11 @@ def test_compare_seeds_script_pairs_results_and_names_a_bad_file(tmp_path, capsy
     mod.main(["compare_seeds.py", *a, "--vs", *b])
     out = json.loads(capsys.readouterr().out)
     assert out["maps"] == 3 and out["seeds_a"] == 2 and out["mean_diff_m"] == pytest.approx(np.mean([501 - 520, 509 - 515, 595 - 610]))
+    assert out["worst_maps_m"] == {"1.png": -6.0, "2.png": -15.0, "0.png": -19.0}  # A's longest against B first
+    mod.main(["compare_seeds.py", *a, "--worst", "1", "--vs", *b])
+    assert json.loads(capsys.readouterr().out)["worst_maps_m"] == {"1.png": -6.0}
+    with pytest.raises(SystemExit, match="--worst takes a number"):
+        mod.main(["compare_seeds.py", *a, "--worst", "x", "--vs", *b])
     # another planner on side B (DARE against TARE Local)
     t = [results("t0", [490, 530, 600], "tare")]
     mod.main(["compare_seeds.py", *a, "--vs-planner", "tare", "--vs", *t])

@@ -35,7 +35,8 @@ def seed_averaged_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     a stochastic policy's sampling noise is what the seeds vary). Each map's distance is averaged
     over its seeds, then compared as in ``paired_comparison``. ``se_m``: standard error of the mean
     difference; ``seed_means_*``: the 100-map means seed by seed, whose spread is how much one
-    evaluation of that planner moves with the seed alone.
+    evaluation of that planner moves with the seed alone; ``diff_quantiles_m``: the 10/25/50/75/90%
+    points of the map-by-map difference (a broad gap moves the median, a few bad maps only the tail).
     """
     a = np.atleast_2d(np.asarray(a, np.float64))
     b = np.atleast_2d(np.asarray(b, np.float64))
@@ -47,7 +48,8 @@ def seed_averaged_comparison(a: np.ndarray, b: np.ndarray) -> dict:
     out = paired_comparison(a_maps, b_maps)
     out.update(se_m=float(d.std(ddof=1) / math.sqrt(len(d))), mean_a_m=float(a.mean()), mean_b_m=float(b.mean()),
                seeds_a=int(a.shape[0]), seeds_b=int(b.shape[0]),
-               seed_means_a_m=[float(x) for x in a.mean(1)], seed_means_b_m=[float(x) for x in b.mean(1)])
+               seed_means_a_m=[float(x) for x in a.mean(1)], seed_means_b_m=[float(x) for x in b.mean(1)],
+               diff_quantiles_m={f"{q}%": float(np.percentile(d, q)) for q in (10, 25, 50, 75, 90)})
     return out
 
 
