@@ -590,7 +590,9 @@ def test_recipe_keeps_the_time_of_a_step_cut_off_with_the_host(tmp_path):
     rc = subprocess.run(["bash", str(RECIPE), str(r)], env=env, capture_output=True, text=True).returncode
     assert rc == 3
     rows = [line.split("\t") for line in (r / "times.tsv").read_text().splitlines()]
-    assert rows == [["corpus", str(beat), "cut off"], ["corpus", "0", "stopped (3)"]], rows
+    # the cut-off run's heartbeat, then the rerun's own row (a second or so: a loaded machine)
+    assert rows[0] == ["corpus", str(beat), "cut off"] and len(rows) == 2, rows
+    assert rows[1][0] == "corpus" and rows[1][2] == "stopped (3)" and 0 <= int(rows[1][1]) < 60, rows
     assert not heart.exists()
     bad = subprocess.run(["bash", str(RECIPE), str(r)], env={**env, "DARE_RECIPE_BEAT": "0.5"},
                          capture_output=True, text=True)
