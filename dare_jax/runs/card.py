@@ -191,7 +191,7 @@ def provenance(metas: list[dict]) -> str:
 
 
 def _is_takeover(meta: dict) -> bool:
-    return bool(meta.get("takeover")) or any(x.get("meta", {}).get("takeover") for x in meta.get("merged", []))
+    return any(m.get("takeover") for m in part_metas(meta))
 
 
 def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: Path | None = None,
