@@ -540,9 +540,17 @@ def test_gpu_recipe_parses_and_exports_its_own_run(monkeypatch, capsys, smoke):
 
 
 def test_pick_head_with_weights_without_a_hop_head_is_one_line(capsys, tmp_path):
-    """``--pick head`` on a file trained without the hop head (the shipped one) stops with one line."""
-    rc, out, err = run(capsys, "evaluate", "--planners", "dare", "--pick", "head", "--limit", "1",
-                       "--out", str(tmp_path / "eval"))
+    """``--pick head`` on a file trained without the hop head stops with one line."""
+    from dare_jax.core.config import EnvConfig
+    from dare_jax.core.model_config import preset
+    from dare_jax.model.export import export_params
+    from dare_jax.model.policy import fresh_params
+
+    mc, _ = preset("test")
+    assert not mc.hop_loss > 0
+    w = export_params(fresh_params(mc, EnvConfig(), 0), mc, EnvConfig(), tmp_path / "no-head.npz")
+    rc, out, err = run(capsys, "evaluate", "--planners", "dare", "--weights", str(w), "--pick", "head",
+                       "--limit", "1", "--out", str(tmp_path / "eval"))
     lines = err.strip().splitlines()
     assert rc == 1 and lines == ["dare-jax: error: pick 'head' needs weights with a hop head, and these have none "
                                  "(train with --set hop_loss=W, or pick 'majority')"], err
