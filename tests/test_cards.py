@@ -42,6 +42,9 @@ def test_provenance_comes_from_the_manifests():
     assert provenance([DEMOS_META]) == "ground-truth planner on maps/set-a, first 7 maps left out, the maps' starts"
     dagger = {**DEMOS_META, "random_start": True, "skip_maps": 0, "takeover": "w.npz"}
     assert provenance([dagger]) == "ground-truth planner on maps/set-a, random starts; DAgger takeover by w.npz"
+    expert = {**dagger, "takeover": None}  # the expert corpus and its takeover corpus: one clause each, not twice
+    assert provenance([expert, dagger]) == \
+        "ground-truth planner on maps/set-a, random starts; the same, with DAgger takeover by w.npz"
     merged = {"merged": [{"meta": {**DEMOS_META, "shard": "0/2"}}, {"meta": {**DEMOS_META, "shard": "1/2"}}]}
     assert provenance([merged, {"producer": "tests"}]) == \
         "ground-truth planner on maps/set-a, first 7 maps left out, the maps' starts; written by tests"

@@ -183,8 +183,9 @@ def provenance(metas: list[dict]) -> str:
             text = (f"{planner} on {shown_maps(str(m['maps'])) if m.get('maps') else 'unknown maps'}"
                     + (f", first {skip} maps left out" if skip else "")
                     + (f", {limit} maps" if limit else "")
-                    + (", random starts" if m.get("random_start", True) else ", the maps' starts")
-                    + ("; DAgger takeover by " + str(m["takeover"]) if _is_takeover(raw) else ""))
+                    + (", random starts" if m.get("random_start", True) else ", the maps' starts"))
+            if _is_takeover(raw):  # the takeover corpus of an expert corpus already named: "the same"
+                text = ("the same, with" if text in clauses else text + ";") + " DAgger takeover by " + str(m["takeover"])
         if text not in clauses:
             clauses.append(text)
     return "; ".join(clauses) or "no manifest meta"
