@@ -119,6 +119,12 @@ def test_card_says_when_the_losses_include_the_hop_head(tmp_path):
     card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz", {**meta, "votes": 5, "pick": "head"}).read_text()
     assert "of 5 samples per plan the hop the hop head scores highest (not in the paper)" in card
     assert "--votes 5 --pick head" in card and "majority" not in card
+    # the head giving way to the majority on a hot node
+    card = write_card(tmp_path / "w.md", run, tmp_path / "w.npz",
+                      {**meta, "votes": 5, "temperature": 0.5, "hot_after": 3, "pick": "head-escape"}).read_text()
+    assert ("of 5 samples per plan the hop the hop head scores highest, the majority hop on a node's 3rd visit "
+            "or later (not in the paper)") in card
+    assert "--votes 5 --temperature 0.5 --hot-after 3 --pick head-escape" in card
 
 
 def test_card_takes_a_given_reproduce_section(tmp_path):

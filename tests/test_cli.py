@@ -557,6 +557,17 @@ def test_pick_head_with_weights_without_a_hop_head_is_one_line(capsys, tmp_path)
     assert not (tmp_path / "eval").exists()
 
 
+def test_pick_head_escape_without_hot_after_is_one_line(capsys, tmp_path):
+    """``--pick head-escape`` gives way to the majority from a node's hot_after-th visit: with
+    ``--hot-after 0`` (never) it would be ``head`` under another name, so it stops with one line."""
+    rc, out, err = run(capsys, "evaluate", "--planners", "dare", "--pick", "head-escape", "--hot-after", "0",
+                       "--limit", "1", "--out", str(tmp_path / "eval"))
+    lines = err.strip().splitlines()
+    assert rc == 1 and lines == ["dare-jax: error: pick head-escape gives way to the majority from a node's "
+                                 "hot_after-th visit, so it needs hot_after >= 1, got 0"], err
+    assert not (tmp_path / "eval").exists()
+
+
 def test_export_names_a_reproduce_file_it_cannot_use(capsys, tmp_path):
     """``export --reproduce FILE``: a missing or empty FILE is one line, before anything is written."""
     (tmp_path / "empty.md").write_text("  \n")

@@ -331,15 +331,17 @@ def test_line_of_sight_table_matches_a_walk_of_each_segment():
 # ---- the planner ----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("votes,temperature,hot_after,pick", [(1, 1.0, 0, "majority"), (3, 0.5, 0, "majority"),
-                                                             (1, 0.0, 2, "majority"), (5, 1.0, 0, "head")])
+                                                             (1, 0.0, 2, "majority"), (5, 1.0, 0, "head"),
+                                                             (5, 0.3, 2, "head-escape")])
 def test_planner_matches_jax_dare_planner(weights, head_weights, votes, temperature, hot_after, pick):
     """Same noise as the JAX planner's key stream -> the same hop, step after step (with
     ``votes`` samples per plan, the same majority, or the same choice of the hop head, and
     the same path; with a temperature, the same scaled initial noise, and temperature 1 on
-    the same revisits)."""
+    the same revisits; with ``pick`` "head-escape", the head's choice on a node's first
+    visits and the majority's from its ``hot_after``-th)."""
     from dare_jax.model.planner import make_dare
 
-    path, params, policy = head_weights if pick == "head" else weights
+    path, params, policy = weights if pick == "majority" else head_weights
     mc = policy.mc
     cfg = TINY
     free, start = tiny_maps(2, 0)
@@ -352,7 +354,7 @@ def test_planner_matches_jax_dare_planner(weights, head_weights, votes, temperat
                                        temperature=temperature, hot_after=hot_after, pick=pick)
     res = cfg.cell_size
     origin = -np.asarray(start[0], np.float64) * res
-    fallbacks = head_not_majority = 0
+    fallbacks = head_not_majority = hot_steps = 0
     for t in range(6):
         _, k_s = jax.random.split(ps.key)
         k0, _ = jax.random.split(k_s)
@@ -373,7 +375,13 @@ def test_planner_matches_jax_dare_planner(weights, head_weights, votes, temperat
         jcells = np.asarray(state.graph.cells)[plan[ok][: mc.pred_horizon]]
         np.testing.assert_array_equal(cells[: jcells.shape[0]], jcells)
         fallbacks += planner.last["fallback"]
-        if pick == "head":  # the driven hop is the samples' hop the head scores highest
+        g = planner.last["graph"]
+        hot = pick == "head-escape" and planner.visits[tuple(int(v) for v in g.ij[g.robot])] >= hot_after
+        if hot:  # the driven hop is the majority's: the earliest of the most chosen
+            ks = planner.last["sample_hops"]
+            assert planner.last["hops"][0] == max(ks, key=ks.count)
+            hot_steps += 1
+        elif pick != "majority":  # the driven hop is the samples' hop the head scores highest
             ks = planner.last["sample_hops"]
             logits = planner.policy.hop_logits(planner.last["belief_feature"])
             assert logits[planner.last["hops"][0]] == max(logits[k] for k in ks)
@@ -384,6 +392,7 @@ def test_planner_matches_jax_dare_planner(weights, head_weights, votes, temperat
     assert sorted(planner.visits.values()) == sorted(v for v in np.asarray(ps.visits).tolist() if v)
     assert not hot_after or max(planner.visits.values()) >= hot_after  # the hot branch ran
     assert pick != "head" or head_not_majority  # the head overruled the majority at least once
+    assert pick != "head-escape" or 0 < hot_steps < 6  # both the head and the majority chose
 
 
 def sim_grid(free, start, cfg, steps=0):

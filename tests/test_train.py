@@ -718,6 +718,8 @@ def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_keeps(tiny_corpus,
 
     assert "the hop head of 3 samples" in load_dare(str(npz), TINY).description
     assert "majority of 3" in load_dare(str(npz), TINY, pick="majority").description
+    assert "the hop head (the majority on a hot node) of 3 samples" in \
+        load_dare(str(npz), TINY, pick="head-escape", hot_after=2).description
     assert OnboardPlanner.from_file(npz).pick == "head"
     plain_npz = export_params(init_ema, mc, TINY, tmp_path / "plain.npz")
     fmc, file_params, manifest = load_weights(plain_npz, TINY)
@@ -726,6 +728,10 @@ def test_hop_loss_adds_the_cross_entropy_of_a_head_the_export_keeps(tiny_corpus,
         load_dare(str(plain_npz), TINY, pick="head")
     with pytest.raises(OnboardWeightsError, match="pick 'head' needs weights with a hop head"):
         OnboardPlanner.from_file(plain_npz, pick="head")
+    with pytest.raises(DareError, match="pick 'head-escape' needs weights with a hop head"):
+        load_dare(str(plain_npz), TINY, pick="head-escape", hot_after=2)
+    with pytest.raises(OnboardWeightsError, match="pick 'head-escape' needs weights with a hop head"):
+        OnboardPlanner.from_file(plain_npz, pick="head-escape", hot_after=2)
     with pytest.raises(DareError, match="pick 'head' needs weights with a hop head"):
         export_params(init_ema, mc, TINY, tmp_path / "bad.npz", pick="head")
     with pytest.raises(DareError, match="pick must be one of majority, head"):

@@ -45,7 +45,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              weights: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
              sampler: Literal["ddim", "ddpm"] = "ddim", ddim_steps: int | None = None, votes: int | None = None,
              temperature: float | None = None, hot_after: int | None = None, skip_maps: int = 0,
-             pick: Literal["majority", "head"] | None = None) -> None:
+             pick: Literal["majority", "head", "head-escape"] | None = None) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     The learned planners ``dare`` and ``ariadne`` run their shipped weights unless
@@ -77,8 +77,9 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
             paper; unset: the file's).
         hot_after: temperature 1 on a node the robot stands on for the N-th time (0 never;
             unset: the file's).
-        pick: DARE's choice among its samples: majority, or head (the hop its hop head scores
-            highest; not in the paper; unset: the file's).
+        pick: DARE's choice among its samples: majority, head (the hop its hop head scores
+            highest), or head-escape (the head's, but the majority's on a node stood on
+            hot_after times or more); not in the paper; unset: the file's.
         skip_maps: leave out the first N maps (``--skip-maps 100 --limit 100`` on the DARE
             train maps: the 100 tuning maps after the 100 evaluation stand-ins).
     """

@@ -183,7 +183,7 @@ def sweep(file: tyro.conf.Positional[Path], out: Path | None = None) -> None:
 def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema: bool = True,
            which: Literal["best", "latest"] = "best", card: bool = True, eval_results: Path | None = None,
            votes: int | None = None, temperature: float | None = None, hot_after: int | None = None,
-           pick: Literal["majority", "head"] | None = None, reproduce: Path | None = None) -> None:
+           pick: Literal["majority", "head", "head-escape"] | None = None, reproduce: Path | None = None) -> None:
     """Export a run's (EMA) weights to a NumPy .npz with a JSON manifest (``--which best|latest``).
 
     ``--votes V`` records the planners' default for the file: sample V hop sequences per
@@ -211,8 +211,10 @@ def export(run: tyro.conf.Positional[Path], out: Path = Path("weights.npz"), ema
             teacher's).
         hot_after: the planners' default visit from which a node is sampled at temperature 1
             (unset: 0, or the teacher's).
-        pick: the planners' default choice among the samples: majority (the hop most choose)
-            or head (the one the hop head scores highest) (unset: majority, or the teacher's).
+        pick: the planners' default choice among the samples: majority (the hop most choose),
+            head (the one the hop head scores highest) or head-escape (the head's, but the
+            majority's on a node stood on hot_after times or more) (unset: majority, or the
+            teacher's).
         reproduce: a markdown file whose text is the card's Reproduce section, instead of the
             run's own commands (a recipe's last step names the recipe).
     """

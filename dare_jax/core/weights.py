@@ -42,8 +42,10 @@ class SamplerError(ValueError):
 
 
 # how a planner picks the hop it executes among its ``votes`` samples: the hop most samples
-# choose, or the sample's hop that the model's hop head (``ModelConfig.hop_loss``) scores highest
-PICKS = ("majority", "head")
+# choose, the sample's hop that the model's hop head (``ModelConfig.hop_loss``) scores highest,
+# or the head's choice that gives way to the majority on a node stood on ``hot_after`` times or
+# more (an escape from the loops the head's own favourite hop can drive)
+PICKS = ("majority", "head", "head-escape")
 
 
 def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_after=None,
@@ -69,6 +71,9 @@ def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_af
         raise SamplerError(f"temperature must be a finite number >= 0 (the scale of DDIM's initial noise), got {t}")
     if int(hot_after) < 0:
         raise SamplerError(f"hot_after must be >= 0 (0: never), got {hot_after}")
+    if pick == "head-escape" and int(hot_after) < 1:
+        raise SamplerError("pick head-escape gives way to the majority from a node's hot_after-th visit, "
+                           f"so it needs hot_after >= 1, got {hot_after}")
     return int(votes), t, int(hot_after), str(pick)
 
 

@@ -29,13 +29,13 @@ GRAPH_FIELDS = ("neighbour_radius",)
 def checked_sampler(schedule: dict | None = None, votes=None, temperature=None, hot_after=None,
                     pick=None, mc: ModelConfig | None = None) -> tuple[int, float, int, str]:
     """``core.weights.sampler_settings`` with a DareError naming the bad setting; with the
-    model config ``mc``, pick "head" also needs a model with a hop head."""
+    model config ``mc``, pick "head" (or "head-escape") also needs a model with a hop head."""
     try:
         settings = sampler_settings(schedule, votes, temperature, hot_after, pick)
     except SamplerError as e:
         raise DareError(str(e)) from None
-    if mc is not None and settings[3] == "head" and not mc.hop_loss > 0:
-        raise DareError("pick 'head' needs weights with a hop head, and these have none "
+    if mc is not None and settings[3] != "majority" and not mc.hop_loss > 0:
+        raise DareError(f"pick '{settings[3]}' needs weights with a hop head, and these have none "
                         "(train with --set hop_loss=W, or pick 'majority')")
     return settings
 

@@ -16,7 +16,10 @@ independent noise in one batched DDIM call and executes the hop most of them cho
 With ``pick`` "head" (not in the paper; a test-time lever) the executed hop is instead the
 samples' hop that the model's hop head (the linear read-out ``ModelConfig.hop_loss`` trains
 on the current belief feature) scores highest, ties to the earliest sample: the diffusion
-proposes ``votes`` plans, the head chooses one, and that sample's plan is drawn.
+proposes ``votes`` plans, the head chooses one, and that sample's plan is drawn. With
+``pick`` "head-escape" the head chooses except on a node the robot stands on for the
+``hot_after``-th time or more, where the majority does: the head's favourite hop, chosen
+again and again on a belief that stops changing, can drive a loop.
 
 ``temperature`` (not in the paper; a test-time lever) scales the initial noise x_T of
 DDIM: 1 is the trained sampler; below 1 draws the samples toward the model's mode, and 0
@@ -144,10 +147,12 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
             k, hops, ok = choose_hop(xs[0], o.robot_edge, cfg, mc.obs_horizon)
         else:
             ks, hops_v, oks = jax.vmap(lambda x: choose_hop(x, o.robot_edge, cfg, mc.obs_horizon))(xs)
-            if pick == "head":  # the hop head's highest-scoring sample (argmax: ties to the earliest)
-                i = jnp.argmax(model.apply({"params": params}, feat, method=DarePolicy.hop_logits)[ks])
-            else:
+            if pick == "majority":
                 i = majority(ks, cfg.n_neighbours)
+            else:  # the hop head's highest-scoring sample (argmax: ties to the earliest)
+                i = jnp.argmax(model.apply({"params": params}, feat, method=DarePolicy.hop_logits)[ks])
+                if pick == "head-escape":  # the majority's on a hot node
+                    i = jnp.where(visits[o.robot] >= hot_after, majority(ks, cfg.n_neighbours), i)
             k, hops, ok = ks[i], hops_v[i], oks[i]
         target = o.robot_nbr[k]
         plan = plan_slots(o.robot, hops, cfg)
@@ -155,7 +160,8 @@ def make_dare(mc: ModelConfig, cfg: EnvConfig, sampler: str = "ddim", steps: int
                                  fallbacks=ps.fallbacks + (~ok).astype(jnp.int32), visits=visits), plan
 
     n_steps = steps if sampler == "ddim" else mc.diffusion_steps
-    vote = (f", {'the hop head' if pick == 'head' else 'majority'} of {votes} samples" if votes > 1 else "") + \
+    chooser = {"head": "the hop head", "head-escape": "the hop head (the majority on a hot node)"}.get(pick, "majority")
+    vote = (f", {chooser} of {votes} samples" if votes > 1 else "") + \
         (f", temperature {temperature:g}" if temperature != 1.0 else "") + \
         (f" (1 from a node's {ordinal(hot_after)} visit)" if hot_after and temperature != 1.0 else "")
     return Planner("dare", init, act, uses_params=True,

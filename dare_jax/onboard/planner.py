@@ -20,7 +20,8 @@ State kept between calls: the lattice anchor, the previous belief feature (obser
 horizon 2; the first call repeats its own), the visited nodes and the sampling RNG. The
 sampler settings (votes, temperature, hot-after, pick) are the file's unless given: with
 ``votes`` V > 1 it samples V plans and drives the hop most choose, or with ``pick="head"``
-the one the file's hop head scores highest (``model.planner``).
+the one the file's hop head scores highest (``pick="head-escape"``: but the majority on a
+node stood on ``hot_after`` times or more; ``model.planner``).
 ``planner.done`` is True once the last graph had no utility left (exploration complete);
 ``planner.last`` holds that call's graph, decoded hops (and each sample's first hop) and
 timings (ms).
@@ -135,8 +136,8 @@ class OnboardPlanner:
                 manifest["schedule"], votes, temperature, hot_after, pick)
         except SamplerError as e:
             raise OnboardError(str(e)) from None
-        if self.pick == "head" and self.policy.hop is None:
-            raise OnboardWeightsError("pick 'head' needs weights with a hop head, and these have none "
+        if self.pick != "majority" and self.policy.hop is None:
+            raise OnboardWeightsError(f"pick '{self.pick}' needs weights with a hop head, and these have none "
                                       "(pick 'majority')")
         self.radius = int(graph.get("neighbour_radius", 2))
         if self.mc.action_dim != 2 * (2 * self.radius + 1):
@@ -240,7 +241,8 @@ class OnboardPlanner:
         first is the one to drive to). ``noise``: explicit initial DDIM noise [Tp, A], or
         [votes, Tp, A] with ``votes`` > 1 (then the hop most samples choose is driven, or with
         ``pick`` "head" the samples' hop the hop head scores highest, ties to the earliest
-        sample, and its sample's path is returned, as ``model.planner``). With a
+        sample, and its sample's path is returned, as ``model.planner``; "head-escape" is
+        the head's choice but the majority's on a node stood on ``hot_after`` times or more). With a
         ``temperature`` other than 1 the noise (drawn or given) is scaled by it, or by 1 on a node
         this planner has stood on ``hot_after`` times (``model.planner``)."""
         t0 = time.perf_counter()
@@ -288,7 +290,8 @@ class OnboardPlanner:
         ok_all = g.edge[g.robot, all_hops[:, 0]].tolist()
         ks = [d if ok else fallback_choice(h, g.edge[g.robot], g.offsets, settings.self_slot)
               for d, ok, h in zip(decoded_all, ok_all, all_hops)]
-        if self.pick == "head" and len(ks) > 1:  # the head's highest-scoring sample, ties to the earliest
+        escape = self.pick == "head-escape" and self.visits[here] >= self.hot_after  # the majority on a hot node
+        if self.pick != "majority" and not escape and len(ks) > 1:  # the head's best sample, ties to the earliest
             best = int(np.argmax(self.policy.hop_logits(feat)[ks]))
         else:
             counts = [ks.count(k) for k in ks]

@@ -160,6 +160,11 @@ def _votes_note(meta: dict) -> str:
         return ", one sample per plan"
     if meta.get("pick") == "head":
         return f", of {v} samples per plan the hop the hop head scores highest (not in the paper)"
+    if meta.get("pick") == "head-escape":
+        from dare_jax.core.weights import ordinal
+
+        return (f", of {v} samples per plan the hop the hop head scores highest, the majority hop on a node's "
+                f"{ordinal(meta.get('hot_after') or 1)} visit or later (not in the paper)")
     return f", majority hop of {v} samples per plan (not in the paper)"
 
 
@@ -261,7 +266,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
                   f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
                   f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
                   f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}"
-                  f"{' --pick head' if meta.get('pick') == 'head' else ''}", "```", ""]
+                  f"{' --pick ' + meta['pick'] if meta.get('pick') not in (None, 'majority') else ''}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path
