@@ -39,7 +39,8 @@ COST_S = {"test_train.py": 165, "test_rl.py": 155, "test_rl_train.py": 110, "tes
           "test_onboard.py": 100, "test_planners.py": 100, "test_graph_parity.py": 80, "test_model.py": 70,
           "test_cli.py": 55, "test_expert.py": 65, "test_stats_harness.py": 45, "test_properties.py": 30,
           "test_env_parity.py": 25, "test_tour.py": 25, "test_packaging.py": 25, "test_growing_graph.py": 25,
-          "test_observation.py": 20, "test_deploy.py": 15, "test_corpus.py": 15, "test_distill.py": 35}
+          "test_observation.py": 20, "test_deploy.py": 15, "test_corpus.py": 15, "test_distill.py": 35,
+          "test_head_tools.py": 60}
 
 
 SMALL_S = 70  # files expected to take at most this long share a pytest process ...
