@@ -105,6 +105,23 @@ def test_path_anatomy_splits_new_and_revisit_hops():
         path_anatomy([], 5, 4.0)
 
 
+def test_results_name_the_weights_a_learned_planner_ran(tmp_path):
+    """A learned planner's options in results.json name its weight file, the shipped one when
+    none was given, and that file's SHA-256; a weight-free planner's hold only what was given."""
+    from dare_jax.core.shipped import shipped_weights
+    from dare_jax.evaluation.harness import recorded_options
+    from dare_jax.train.loop import file_sha256
+
+    ran = recorded_options("dare", {"dare": {"weights": None, "votes": 3, "pick": None}})
+    assert ran == {"votes": 3, "weights": str(shipped_weights("dare")),
+                   "weights_sha256": file_sha256(shipped_weights("dare"))}
+    w = tmp_path / "w.npz"
+    w.write_bytes(b"one")
+    other = recorded_options("ariadne", {"ariadne": {"weights": str(w)}})
+    assert other["weights"] == str(w) and other["weights_sha256"] != ran["weights_sha256"]
+    assert recorded_options("tare", {"dare": {"votes": 3}}) == {}
+
+
 def test_evaluate_writes_outputs(tmp_path):
     cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
     res = evaluate(["nearest", "utility"], "generated:3:0", tmp_path, cfg, seed=0, gif=True, gif_limit=1)

@@ -13,7 +13,8 @@ from tqdm.auto import tqdm
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.evaluation import report
-from dare_jax.evaluation.registry import get_planner
+from dare_jax.core.shipped import shipped_weights
+from dare_jax.evaluation.registry import LEARNED, get_planner
 from dare_jax.maps.sources import resolve_maps
 from dare_jax.planners.rollout import rollout
 
@@ -67,6 +68,20 @@ def run_planner(planner, free, start, cfg: EnvConfig, seed: int, batch: int, rec
     return res, traces
 
 
+def recorded_options(pname: str, planner_options: dict | None) -> dict:
+    """The options a planner ran with, as results.json records them: those given, and for a
+    learned planner the weights it loaded (its shipped file when none was given) with their
+    SHA-256, so a results file names the version of the file that made it."""
+    from dare_jax.train.loop import file_sha256
+
+    opts = {k: v for k, v in (planner_options or {}).get(pname, {}).items() if v is not None}
+    if pname in LEARNED:
+        w = Path(opts.get("weights") or shipped_weights(pname))
+        opts["weights"] = str(w)
+        opts["weights_sha256"] = file_sha256(w)
+    return opts
+
+
 def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: int = 0,
              limit: int | None = None, batch: int = 64, gif: bool = False, gif_limit: int | None = None,
              versus: str | None = None, planner_options: dict | None = None, skip: int = 0) -> dict:
@@ -94,7 +109,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
                 raise DareError(f"{pname}: more frontier points than max_frontiers={cfg.max_frontiers} on "
                                 f"{', '.join(bad)}; rerun with a larger --max-frontiers")
             d = res["distance_m"]
-            opts = {k: v for k, v in (planner_options or {}).get(pname, {}).items() if v is not None}
+            opts = recorded_options(pname, planner_options)
             results["planners"][pname] = {
                 "description": planner.description, "options": opts,
                 "mean_m": float(d.mean()), "std_m": float(d.std()),
