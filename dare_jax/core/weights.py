@@ -46,6 +46,7 @@ class SamplerError(ValueError):
 # or the head's choice that gives way to the majority on a node stood on ``hot_after`` times or
 # more (an escape from the loops the head's own favourite hop can drive)
 PICKS = ("majority", "head", "head-escape")
+HEAD_PICKS = ("head", "head-escape")  # the picks that read the hop head (a file needs one)
 
 
 def sampler_settings(schedule: dict | None, votes=None, temperature=None, hot_after=None,

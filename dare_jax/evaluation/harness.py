@@ -13,8 +13,7 @@ from tqdm.auto import tqdm
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.evaluation import report
-from dare_jax.core.shipped import shipped_weights
-from dare_jax.evaluation.registry import LEARNED, get_planner
+from dare_jax.evaluation.registry import LEARNED, get_planner, planner_weights
 from dare_jax.maps.sources import resolve_maps
 from dare_jax.planners.rollout import rollout
 
@@ -76,7 +75,7 @@ def recorded_options(pname: str, planner_options: dict | None) -> dict:
 
     opts = {k: v for k, v in (planner_options or {}).get(pname, {}).items() if v is not None}
     if pname in LEARNED:
-        w = Path(opts.get("weights") or shipped_weights(pname))
+        w = Path(planner_weights(pname, opts.get("weights")))
         opts["weights"] = str(w)
         opts["weights_sha256"] = file_sha256(w)
     return opts

@@ -23,9 +23,14 @@ def available() -> list[str]:
     return sorted([*_weight_free(), *LEARNED])
 
 
+def planner_weights(name: str, weights=None):
+    """The weights a learned planner loads: ``weights`` when given, else its shipped file."""
+    return weights or shipped_weights(name)
+
+
 def _dare(cfg: EnvConfig, weights=None, sampler="ddim", steps=None, votes=None, temperature=None,
           hot_after=None, pick=None, **_) -> Planner:
-    weights = weights or shipped_weights("dare")
+    weights = planner_weights("dare", weights)
     from dare_jax.model.planner import load_dare
     from dare_jax.train.weights import load_weights
 
@@ -33,7 +38,7 @@ def _dare(cfg: EnvConfig, weights=None, sampler="ddim", steps=None, votes=None, 
 
 
 def _ariadne(cfg: EnvConfig, weights=None, **_) -> Planner:
-    weights = weights or shipped_weights("ariadne")
+    weights = planner_weights("ariadne", weights)
     from dare_jax.rl.planner import load_ariadne
 
     return load_ariadne(weights, cfg)

@@ -13,6 +13,7 @@ from dare_jax.core.errors import DareError
 from dare_jax.core.model_config import ModelConfig
 from dare_jax.core.schedule import cosine_schedule
 from dare_jax.core.weights import (
+    HEAD_PICKS,
     SamplerError,
     WeightsError,
     flatten,
@@ -34,7 +35,7 @@ def checked_sampler(schedule: dict | None = None, votes=None, temperature=None, 
         settings = sampler_settings(schedule, votes, temperature, hot_after, pick)
     except SamplerError as e:
         raise DareError(str(e)) from None
-    if mc is not None and settings[3] != "majority" and not mc.hop_loss > 0:
+    if mc is not None and settings[3] in HEAD_PICKS and not mc.hop_loss > 0:
         raise DareError(f"pick '{settings[3]}' needs weights with a hop head, and these have none "
                         "(train with --set hop_loss=W, or pick 'majority')")
     return settings

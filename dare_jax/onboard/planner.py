@@ -38,6 +38,7 @@ import numpy as np
 from dare_jax.core.actions import decode_actions
 from dare_jax.core.model_config import ModelConfig
 from dare_jax.core.weights import (
+    HEAD_PICKS,
     SamplerError,
     WeightsError,
     read_weights,
@@ -136,7 +137,7 @@ class OnboardPlanner:
                 manifest["schedule"], votes, temperature, hot_after, pick)
         except SamplerError as e:
             raise OnboardError(str(e)) from None
-        if self.pick != "majority" and self.policy.hop is None:
+        if self.pick in HEAD_PICKS and self.policy.hop is None:
             raise OnboardWeightsError(f"pick '{self.pick}' needs weights with a hop head, and these have none "
                                       "(pick 'majority')")
         self.radius = int(graph.get("neighbour_radius", 2))
@@ -291,7 +292,7 @@ class OnboardPlanner:
         ks = [d if ok else fallback_choice(h, g.edge[g.robot], g.offsets, settings.self_slot)
               for d, ok, h in zip(decoded_all, ok_all, all_hops)]
         escape = self.pick == "head-escape" and self.visits[here] >= self.hot_after  # the majority on a hot node
-        if self.pick != "majority" and not escape and len(ks) > 1:  # the head's best sample, ties to the earliest
+        if self.pick in HEAD_PICKS and not escape and len(ks) > 1:  # the head's best sample, ties to the earliest
             best = int(np.argmax(self.policy.hop_logits(feat)[ks]))
         else:
             counts = [ks.count(k) for k in ks]

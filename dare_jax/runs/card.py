@@ -9,6 +9,7 @@ from pathlib import Path
 
 from dare_jax.core.errors import DareError
 from dare_jax.core.model_config import THIN_ENCODER_FEATURES, student_layers
+from dare_jax.core.weights import HEAD_PICKS, ordinal
 from dare_jax.data.info import corpus_info
 from dare_jax.data.manifest import DEMOS_LEGACY_BATCH, part_metas
 from dare_jax.maps.sources import shown_maps
@@ -148,8 +149,6 @@ def _temperature_note(meta: dict) -> str:
     h = int(meta.get("hot_after") or 0)
     if t == 1.0:
         return ""
-    from dare_jax.core.weights import ordinal
-
     hot = f", 1 from a node's {ordinal(h)} visit" if h else ""
     return f", initial noise x {t:g} (temperature{hot}; not in the paper)"
 
@@ -161,8 +160,6 @@ def _votes_note(meta: dict) -> str:
     if meta.get("pick") == "head":
         return f", of {v} samples per plan the hop the hop head scores highest (not in the paper)"
     if meta.get("pick") == "head-escape":
-        from dare_jax.core.weights import ordinal
-
         return (f", of {v} samples per plan the hop the hop head scores highest, the majority hop on a node's "
                 f"{ordinal(meta.get('hot_after') or 1)} visit or later (not in the paper)")
     return f", majority hop of {v} samples per plan (not in the paper)"
@@ -266,7 +263,7 @@ def write_card(path: Path, run: Path, weights: Path, meta: dict, eval_results: P
                   f"{' --votes ' + str(meta['votes']) if (meta.get('votes') or 1) > 1 else ''}"
                   f"{' --temperature ' + format(meta['temperature'], 'g') if meta.get('temperature') not in (None, 1.0) else ''}"
                   f"{' --hot-after ' + str(meta['hot_after']) if meta.get('hot_after') else ''}"
-                  f"{' --pick ' + meta['pick'] if meta.get('pick') not in (None, 'majority') else ''}", "```", ""]
+                  f"{' --pick ' + meta['pick'] if meta.get('pick') in HEAD_PICKS else ''}", "```", ""]
     lines += evaluation_section(eval_results)
     path.write_text("\n".join(lines))
     return path
