@@ -91,3 +91,23 @@ def test_bench_expert_workers_run_their_shares_side_by_side():
     assert res["episodes_per_hour"] > 0
     with pytest.raises(DareError, match="--workers must be between 1 and --episodes"):
         bench_expert_workers(4, episodes=3, cfg=TINY)
+
+
+@pytest.mark.slow  # one compile of the test preset's train step, ~20 s
+def test_profile_train_accounts_for_the_traced_step():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "profile_train.py"
+    spec = importlib.util.spec_from_file_location("profile_train", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.profile("test", batch=2, steps=1, diffusion_batch=2, top=5)
+    assert res["s_per_step"] > 0 and res["traced_ms_per_step"] > 0 and len(res["ops"]) == 5
+    # every traced operation is counted in exactly one part, forward or backward
+    assert sum(res["parts_ms"].values()) == pytest.approx(res["traced_ms_per_step"], abs=0.1 * len(res["parts_ms"]))
+    assert {"encoder attention / fwd", "encoder attention / bwd", "noise model / fwd"} <= set(res["parts_ms"])
+    assert all(p.endswith((" / fwd", " / bwd")) for p in res["parts_ms"])
+    assert [r["ms"] for r in res["ops"]] == sorted((r["ms"] for r in res["ops"]), reverse=True)
+    assert mod.part_of("jit(f)/transpose(jvp(DarePolicy.encode))/encoder/layer0/attn/dot_general") == \
+        "encoder attention / bwd"
