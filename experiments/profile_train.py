@@ -15,24 +15,17 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import glob
 import gzip
 import json
 import re
 import tempfile
 import time
-from pathlib import Path
 
 import jax
 
-from dare_jax.core.config import EnvConfig
-from dare_jax.core.model_config import preset
-from dare_jax.model.graph_batch import FlatGraph, capacity_for
-from dare_jax.runs.runtime import batch_sharding
-from dare_jax.train.bench import _reader
-from dare_jax.train.data import pack_batch
-from dare_jax.train.loop import device_putter, new_states
+from dare_jax.train.bench import step_inputs
+from dare_jax.train.loop import new_states
 from dare_jax.train.step import make_train_step
 
 
@@ -53,18 +46,8 @@ def part_of(op_name: str) -> str:
 
 def profile(config: str = "cpu", batch: int = 64, steps: int = 3, data: str | None = None, seed: int = 0,
             hop_loss: float = 0.1, diffusion_batch: int = 4, top: int = 30) -> dict:
-    mc, tc = preset(config)
-    mc = dataclasses.replace(mc, hop_loss=hop_loss)
-    tc = dataclasses.replace(tc, batch_size=batch, diffusion_batch=diffusion_batch)
-    with tempfile.TemporaryDirectory() as tmp:
-        reader = _reader(data, EnvConfig(), Path(tmp))
-        cfg = reader.cfg
-        it = reader.batch_ids(batch, epochs=None, seed=seed)
-        raw = [reader.samples(next(it)) for _ in range(steps + 1)]
-    cap = capacity_for(max(int(b["node_mask"].sum()) for b in raw), tc.node_bucket, cfg)
-    put = device_putter(batch_sharding())
-    dev = [(FlatGraph(**jax.tree_util.tree_map(put, p)), put(a))
-           for p, a in (pack_batch(b, cfg, 1, tc.node_bucket, cap) for b in raw)]
+    inp = step_inputs(config, batch, steps + 1, data, seed, diffusion_batch, hop_loss)
+    mc, tc, cfg, cap, dev = inp.mc, inp.tc, inp.cfg, inp.capacity, inp.batches
     states = new_states(mc, tc, cfg, [seed], [tc.lr])
     fn = make_train_step(mc, tc)
     states, m = fn(states, *dev[0])

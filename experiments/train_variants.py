@@ -21,30 +21,17 @@ import argparse
 import dataclasses
 import json
 import math
-import tempfile
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import dare_jax.model.layers as L
-from dare_jax.core.config import EnvConfig
-from dare_jax.core.model_config import preset
-from dare_jax.model.graph_batch import FlatGraph, capacity_for, pack
-from dare_jax.runs.runtime import batch_sharding
-from dare_jax.train.bench import _reader
-from dare_jax.train.data import pack_batch
-from dare_jax.train.loop import device_putter, new_states
+from dare_jax.model.graph_batch import pack
+from dare_jax.train.bench import step_inputs
+from dare_jax.train.loop import new_states
 from dare_jax.train.step import make_train_step
-
-
-def _samples(n: int, seed: int = 0) -> tuple[list[dict], EnvConfig]:
-    with tempfile.TemporaryDirectory() as tmp:
-        reader = _reader(None, EnvConfig(), Path(tmp))
-        it = reader.batch_ids(64, epochs=None, seed=seed)
-        return [reader.samples(next(it)) for _ in range(n)], reader.cfg
 
 
 def folded(q, k, v, bias):
@@ -91,7 +78,8 @@ def windowed(nbr: np.ndarray, edge: np.ndarray, block: int, pad: int, boolean: b
 
 
 def layer(reps: int = 4) -> dict:
-    (b,), cfg = _samples(1)
+    inp = step_inputs("cpu", 64, 1)
+    b, cfg = inp.raw[0], inp.cfg
     p = pack(b["node_features"], b["node_mask"], b["edge_mask"], b["robot"], cfg, bucket=512)
     c = p["feats"].shape[0]
     rng = np.random.default_rng(0)
@@ -128,14 +116,8 @@ def step(rounds: int = 4, steps: int = 5, diffusion_batch: int = 4) -> dict:
     from jax._src.interpreters import mlir
     from jax._src.random import threefry2x32 as tf
 
-    mc0, tc = preset("cpu")
-    mc0 = dataclasses.replace(mc0, hop_loss=0.1)
-    tc = dataclasses.replace(tc, diffusion_batch=diffusion_batch)
-    raw, cfg = _samples(steps + 1)
-    cap = capacity_for(max(int(b["node_mask"].sum()) for b in raw), tc.node_bucket, cfg)
-    put = device_putter(batch_sharding())
-    dev = [(FlatGraph(**jax.tree_util.tree_map(put, p)), put(a))
-           for p, a in (pack_batch(b, cfg, 1, tc.node_bucket, cap) for b in raw)]
+    inp = step_inputs("cpu", 64, steps + 1, diffusion_batch=diffusion_batch, hop_loss=0.1)
+    mc0, tc, cfg, cap, dev = inp.mc, inp.tc, inp.cfg, inp.capacity, inp.batches
     plain, rolled = L.band_attention, tf._threefry2x32_cpu_lowering_rule
     setups = {"project": (mc0, plain, rolled), "division moved": (mc0, folded, rolled),
               "unrolled threefry": (mc0, plain, tf._threefry2x32_lowering_rule),

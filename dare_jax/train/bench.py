@@ -14,7 +14,7 @@ import numpy as np
 
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.features import lattice_node_features
-from dare_jax.core.model_config import preset
+from dare_jax.core.model_config import ModelConfig, TrainConfig, preset
 from dare_jax.data.reader import CorpusReader
 from dare_jax.data.store import CorpusWriter
 from dare_jax.data.synthetic import synthetic_episode
@@ -35,28 +35,50 @@ def _reader(data: str | None, cfg: EnvConfig, tmp: Path) -> CorpusReader:
     return CorpusReader(tmp, cfg, "all")
 
 
-def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None,
-                seed: int = 0, diffusion_batch: int = 1, hop_loss: float = 0.0) -> dict:
+@dataclasses.dataclass
+class StepInputs:
+    """What a timed train step needs: the configs, the raw reader batches, their pack
+    capacity and the packed batches on the devices (``(FlatGraph, actions)`` each)."""
+
+    mc: ModelConfig
+    tc: TrainConfig
+    cfg: EnvConfig
+    raw: list
+    capacity: int
+    batches: list
+
+
+def step_inputs(config: str, batch: int, n_batches: int, data: str | None = None, seed: int = 0,
+                diffusion_batch: int = 1, hop_loss: float = 0.0) -> StepInputs:
+    """``n_batches`` batches of ``data`` (synthetic episodes when None) packed at one capacity
+    and placed on the devices, with the preset's configs set to the batch and options."""
+    from dare_jax.model.graph_batch import capacity_for
+    from dare_jax.runs.runtime import batch_sharding
+    from dare_jax.train.loop import device_putter
+
     mc, tc = preset(config)
     mc = dataclasses.replace(mc, hop_loss=hop_loss)
     tc = dataclasses.replace(tc, batch_size=batch, diffusion_batch=diffusion_batch)
     with tempfile.TemporaryDirectory() as tmp:
         reader = _reader(data, EnvConfig(), Path(tmp))
         cfg = reader.cfg
-        n_dev = jax.device_count()
         it = reader.batch_ids(batch, epochs=None, seed=seed)
-        raw = [reader.samples(next(it)) for _ in range(steps + 1)]
-    from dare_jax.model.graph_batch import capacity_for
-
+        raw = [reader.samples(next(it)) for _ in range(n_batches)]
+    n_dev = jax.device_count()
     cap = capacity_for(max(int(b["node_mask"].reshape(n_dev, -1).sum(-1).max()) for b in raw), tc.node_bucket, cfg)
-    batches = [pack_batch(b, cfg, n_dev, tc.node_bucket, cap) for b in raw]
-    from dare_jax.runs.runtime import batch_sharding
-    from dare_jax.train.loop import device_putter
-
     put = device_putter(batch_sharding())
+    dev = [(FlatGraph(**jax.tree_util.tree_map(put, p)), put(a))
+           for p, a in (pack_batch(b, cfg, n_dev, tc.node_bucket, cap) for b in raw)]
+    return StepInputs(mc, tc, cfg, raw, cap, dev)
+
+
+def bench_train(config: str = "paper", batch: int = 32, steps: int = 5, data: str | None = None,
+                seed: int = 0, diffusion_batch: int = 1, hop_loss: float = 0.0) -> dict:
+    inp = step_inputs(config, batch, steps + 1, data, seed, diffusion_batch, hop_loss)
+    mc, tc, cfg, raw, cap, dev = inp.mc, inp.tc, inp.cfg, inp.raw, inp.capacity, inp.batches
+    n_dev = jax.device_count()
     states = new_states(mc, tc, cfg, [seed], [tc.lr])
     fn = make_train_step(mc, tc)
-    dev = [(FlatGraph(**jax.tree_util.tree_map(put, p)), put(a)) for p, a in batches]
     t = time.perf_counter()
     states, m = fn(states, *dev[0])
     jax.block_until_ready(m)
