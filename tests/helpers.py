@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import importlib.util
 import os
 from pathlib import Path
 
@@ -17,6 +18,15 @@ TINY = EnvConfig(map_h=100, map_w=100, max_steps=96, max_frontiers=96)
 # fixtures that every file regenerates are kept (the maps below: a compile of the generator
 # for each map count, ~15 s, paid once per run instead of once per file)
 SHARED = os.environ.get("DARE_JAX_TEST_SHARED")
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+
+
+def experiment(name: str):
+    """The script ``experiments/<name>.py`` as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(name, EXPERIMENTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @functools.lru_cache(maxsize=None)

@@ -3,7 +3,7 @@
 import pytest
 
 from dare_jax.evaluation.bench import bench_env, bench_planners, bench_stream
-from tests.helpers import TINY
+from tests.helpers import TINY, experiment
 
 
 @pytest.mark.slow  # two compiles of the env step, ~45 s
@@ -95,13 +95,7 @@ def test_bench_expert_workers_run_their_shares_side_by_side():
 
 @pytest.mark.slow  # one compile of the test preset's train step, ~20 s
 def test_profile_train_accounts_for_the_traced_step():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "profile_train.py"
-    spec = importlib.util.spec_from_file_location("profile_train", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = experiment("profile_train")
     res = mod.profile("test", batch=2, steps=1, diffusion_batch=2, top=5)
     assert res["s_per_step"] > 0 and res["traced_ms_per_step"] > 0 and len(res["ops"]) == 5
     # every traced operation is counted in exactly one part, forward or backward

@@ -15,11 +15,9 @@ rules (assumptions listed there) with the Nearest planner.
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import os
 import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -35,17 +33,9 @@ from dare_jax.planners.rollout import rollout  # noqa: E402
 from dare_jax.graph import lattice  # noqa: E402
 from dare_jax.maps.io import load_maps  # noqa: E402
 from dare_jax.planners import get_planner  # noqa: E402
+from tests.helpers import experiment  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST_STEPS = 15
-
-
-def _load_check_module():
-    spec = importlib.util.spec_from_file_location(
-        "growing_graph_check", ROOT / "experiments" / "growing_graph_check.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _hop_len(a: int, b: int, cfg: EnvConfig) -> float:
@@ -131,7 +121,7 @@ def test_growing_and_rebuilt_graph_take_the_same_first_hops(dare_maps_dir):
 
 @pytest.mark.slow
 def test_growing_graph_changes_nearest_distance_by_noise_only(dare_maps_dir):
-    check = _load_check_module()
+    check = experiment("growing_graph_check")
     res = check.compare(dare_maps_dir, n=20, max_steps=256, log=None)
     assert res["n_maps"] >= 20
     rel = res["relative_diff_of_means"]

@@ -4,26 +4,18 @@ the frozen encoder's features)."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dare_jax.train.loop import RunSpec, train
+from tests.helpers import experiment
 
-ROOT = Path(__file__).resolve().parents[1]
 # a short run of the test preset with the hop head (its losses need not be good: the tools
 # are checked against their own definitions, not against a level of accuracy)
 SETTINGS = {"val_every": 4, "ckpt_every": 4, "log_every": 2, "rollout_every": 0, "val_batches": 1,
             "batch_size": 4, "hop_loss": 0.5}
-
-
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +39,7 @@ def test_head_accuracy_counts_the_heads_argmax_against_the_expert(head_run, tiny
     from dare_jax.train.loop import corpus_config, read_run_config
     from dare_jax.train.weights import load_run_params
 
-    ha = _script("head_accuracy")
+    ha = experiment("head_accuracy")
     res = ha.accuracies(head_run, [tiny_corpus], n=16, seed=3)
     assert res["samples"] == 16 and res["step"] == 4
     assert ha.accuracies(head_run, [tiny_corpus], n=16, seed=3) == res
@@ -72,7 +64,7 @@ def test_head_probe_fits_read_outs_and_keeps_its_features(head_run, tiny_corpus,
     """Each read-out fits its training samples (a few dozen samples, many steps: near all
     right), the run's own head is scored over the robot's edges, and ``features`` serves a
     rerun of the same settings without encoding again."""
-    hp = _script("head_probe")
+    hp = experiment("head_probe")
     kept = tmp_path / "features.npz"
     res = hp.probe(head_run, [tiny_corpus], n_train=32, n_val=32, steps=200, hidden=16, features=kept)
     assert res["train_samples"] == res["val_samples"] == 32 and res["step"] == 4

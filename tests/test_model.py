@@ -17,7 +17,7 @@ from dare_jax.model.diffusion import ddim_sample, ddpm_sample
 from dare_jax.model.encoder import GraphEncoder
 from dare_jax.model.policy import DarePolicy, count_params, init_params
 from dare_jax.core.schedule import cosine_schedule, ddim_timesteps
-from tests.helpers import TINY
+from tests.helpers import TINY, experiment
 
 MC, _ = preset("test")
 
@@ -185,3 +185,34 @@ def test_noise_model_is_causal_in_actions(batch):
     y1 = f(x.at[:, 5:].set(0.0))  # later action tokens do not change earlier outputs
     np.testing.assert_allclose(np.asarray(y1[:, :5]), np.asarray(y0[:, :5]), atol=1e-6)
     assert not np.allclose(np.asarray(y1[:, 5:]), np.asarray(y0[:, 5:]))
+
+
+def test_train_variants_attention_forms_equal_the_band_form(batch):
+    """experiments/train_variants.py times rearrangements of the band attention (the softmax's
+    division moved past the value product, windows built per block, a boolean mask) as the
+    same function: each gives the band form's output and gradients, and a window too narrow
+    for the neighbours is refused rather than timed."""
+    tv = experiment("train_variants")
+    d = GB.pack(batch["node_features"], batch["node_mask"], batch["edge_mask"], batch["robot"], TINY, bucket=64)
+    block, c = GB.band_block(TINY), d["feats"].shape[0]
+    bias = layers.band_bias(jnp.asarray(d["band"]))
+    rng = np.random.default_rng(0)
+    q, k, v, w = (jnp.asarray(rng.normal(size=(c, 2, 8)).astype(np.float32)) for _ in range(4))
+    # the loss reads the graph's rows only, as the model does: a padding row has no neighbours,
+    # and its uniform output's gradient depends on the form (zero through a boolean mask)
+    w = w * jnp.asarray(d["valid"])[:, None, None]
+    forms = {"division moved": lambda q, k, v: tv.folded(q, k, v, bias),
+             "per-block windows": tv.windowed(d["nbr"], d["edge"], block, block),
+             "boolean mask": tv.windowed(d["nbr"], d["edge"], block, block, boolean=True)}
+
+    def value_and_grads(f):
+        return jax.jit(jax.value_and_grad(lambda q, k, v: jnp.sum(f(q, k, v) * w), argnums=(0, 1, 2)))(q, k, v)
+
+    want, want_g = value_and_grads(lambda q, k, v: layers.band_attention(q, k, v, bias))
+    for name, f in forms.items():
+        got, got_g = value_and_grads(f)
+        np.testing.assert_allclose(float(got), float(want), rtol=1e-5, err_msg=name)
+        for a, b in zip(got_g, want_g):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-4, err_msg=name)
+    with pytest.raises(ValueError, match="beyond"):
+        tv.windowed(d["nbr"], d["edge"], block, 0)

@@ -16,6 +16,7 @@ from dare_jax.evaluation.stats import (
     path_anatomy,
     seed_averaged_comparison,
 )
+from tests.helpers import experiment
 
 
 def test_paired_comparison_against_hand_computation():
@@ -55,13 +56,7 @@ def test_seed_averaged_comparison():
 def test_compare_seeds_script_pairs_results_and_names_a_bad_file(tmp_path, capsys):
     """experiments/compare_seeds.py: the seed-averaged comparison of two sides' results.json
     files, and one line naming the file when one is missing or not a results file."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "compare_seeds.py"
-    spec = importlib.util.spec_from_file_location("compare_seeds", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = experiment("compare_seeds")
 
     def results(name, dist, planner="dare"):
         f = tmp_path / f"{name}.json"
