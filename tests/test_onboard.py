@@ -504,8 +504,11 @@ def test_bad_input(weights, tmp_path):
     with pytest.raises(OnboardWeightsError, match="does not exist"):
         OnboardPlanner.from_file(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(OnboardWeightsError, match="not a readable"):
+    with pytest.raises(OnboardWeightsError, match=r"not a readable \.npz weight file \(not a whole zip archive\)$"):
         OnboardPlanner.from_file(tmp_path / "junk.npz")
+    (tmp_path / "cut.npz").write_bytes(path.read_bytes()[:4096])  # a zip cut short in a copy
+    with pytest.raises(OnboardWeightsError, match="not a readable"):
+        OnboardPlanner.from_file(tmp_path / "cut.npz")
     with np.load(path) as z:
         data = {k: z[k] for k in z.files}
     name = next(k for k in data if k.endswith("kernel"))

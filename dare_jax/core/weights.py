@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +123,8 @@ def read_weights(path) -> tuple[dict[str, np.ndarray], dict]:
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"weights file {path} does not exist")
+    if not zipfile.is_zipfile(path):  # else NumPy's error speaks of pickled data
+        raise WeightsError(f"{path} is not a readable .npz weight file (not a whole zip archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
