@@ -214,6 +214,15 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
     rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config", "test",
                      "--steps", "2", "--set", "nosuch=1")
     assert rc == 1 and "nosuch" in err
+    # a value of the wrong type is named at once (not a comparison failing inside the config)
+    for item, want in [("lr=abc", "TrainConfig.lr must be a finite number, got 'abc'"),
+                       ("lr=NaN", "TrainConfig.lr must be a finite number, got nan"),
+                       ("augment=1", "TrainConfig.augment must be true or false, got 1"),
+                       ("enc_layers=2.5", "ModelConfig.enc_layers must be a whole number, got 2.5"),
+                       ("prediction=3", "ModelConfig.prediction must be a string, got 3")]:
+        rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config",
+                         "test", "--steps", "2", "--set", item)
+        assert rc == 1 and err.strip().splitlines() == [f"dare-jax: error: {want}"], (item, err)
 
 
 def test_card_remakes_the_corpus_commands():

@@ -442,6 +442,29 @@ def test_sweep_vmaps_runs_that_share_shapes(tiny_corpus, tmp_path, full_run):
     assert max(float(np.abs(x - y).max()) for x, y in zip(_leaves(c), _leaves(e))) > 1e-4
 
 
+def test_sweep_file_values_the_sweep_reads_are_checked(tmp_path):
+    """The values a sweep reads itself (steps, skip_maps, the vmapped lr and seed) are checked
+    when the file is read: one line naming the file and the key, not a traceback or a seed
+    silently cut to a whole number."""
+    from dare_jax.runs.sweep import load_sweep
+
+    f = tmp_path / "s.json"
+    base = {"config": "test", "data": ["c"], "steps": 4, "grid": {"lr": [1e-3, 3], "seed": [0, 2]}}
+    f.write_text(json.dumps(base))
+    assert load_sweep(f) == base
+    for change, want in [({"steps": "4"}, "'steps' must be a whole number >= 1, got '4'"),
+                         ({"steps": 0}, "'steps' must be a whole number >= 1, got 0"),
+                         ({"skip_maps": 1.5}, "'skip_maps' must be a whole number >= 0, got 1.5"),
+                         ({"grid": {"seed": [0, 0.5]}}, "grid 'seed' holds 0.5, not a whole number >= 0"),
+                         ({"grid": {"seed": [True]}}, "grid 'seed' holds True, not a whole number >= 0"),
+                         ({"grid": {"lr": ["x"]}}, "grid 'lr' holds 'x', not a positive number"),
+                         ({"grid": {"lr": [0]}}, "grid 'lr' holds 0, not a positive number")]:
+        f.write_text(json.dumps({**base, **change}))
+        with pytest.raises(DareError) as e:
+            load_sweep(f)
+        assert str(e.value) == f"sweep file {f}: {want}"
+
+
 def test_runs_written_before_new_config_fields_still_resume(tmp_path):
     from dare_jax.core.model_config import preset
     from dare_jax.train.loop import CONFIG_FILE, _check_config

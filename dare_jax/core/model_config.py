@@ -7,14 +7,34 @@ through JSON in a run folder, a checkpoint or an exported weight file.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from dare_jax.core.errors import DareError
+
+
+# a field's declared type: the Python types its value may have, and the words of the error
+_FIELD_TYPES = {"int": ((int,), "a whole number"), "float": ((int, float), "a finite number"),
+                "bool": ((bool,), "true or false"), "str": ((str,), "a string")}
 
 
 class JsonConfig:
     """to_dict / from_dict for the config dataclasses (unknown fields are an error)."""
 
     _kind = "config"
+
+    def _check_types(self) -> None:
+        """Each field holds a value of its declared type (a whole number where a float is
+        declared is fine; NaN and infinities are not numbers here), so that a wrong value
+        from ``--set`` or a sweep file is named at once, not by a comparison that fails later."""
+        for f in dataclasses.fields(self):
+            declared = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+            kinds, what = _FIELD_TYPES.get(declared, (None, None))
+            v = getattr(self, f.name)
+            if kinds is None:
+                continue
+            if (isinstance(v, bool) and bool not in kinds) or not isinstance(v, kinds) or \
+                    (isinstance(v, float) and not math.isfinite(v)):
+                raise DareError(f"{type(self).__name__}.{f.name} must be {what}, got {v!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -65,6 +85,7 @@ class ModelConfig(JsonConfig):
     hop_loss: float = 0.0
 
     def __post_init__(self):
+        self._check_types()
         for name in ("d_model", "enc_heads", "noise_d", "noise_heads", "enc_layers", "noise_layers",
                      "obs_horizon", "pred_horizon", "action_dim", "diffusion_steps", "ddim_steps"):
             if getattr(self, name) <= 0:
@@ -140,6 +161,7 @@ class TrainConfig(JsonConfig):
     distill_features: float = 0.0
 
     def __post_init__(self):
+        self._check_types()
         for name in ("batch_size", "steps", "val_every", "ckpt_every", "log_every", "node_bucket",
                      "keep_best", "val_batches", "diffusion_batch"):
             if getattr(self, name) <= 0:

@@ -79,6 +79,7 @@ class RLConfig(JsonConfig):
     ckpt_every: int = 500
 
     def __post_init__(self):
+        self._check_types()
         for name in ("d_model", "enc_layers", "enc_heads", "enc_ffn", "batch_size", "replay_size", "target_every",
                      "n_envs", "collect_steps", "map_cells", "max_steps", "max_frontiers", "log_every", "ckpt_every"):
             if getattr(self, name) <= 0:

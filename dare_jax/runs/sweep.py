@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import tomllib
 from pathlib import Path
 
@@ -29,7 +30,22 @@ def load_sweep(path: Path) -> dict:
             raise DareError(f"sweep file {path} lacks {key!r}")
     if not isinstance(spec["grid"], dict) or not spec["grid"]:
         raise DareError(f"sweep file {path}: 'grid' must map field names to lists of values")
+    # the values the sweep itself reads (the others are config fields, checked by the configs)
+    for key, least in (("steps", 1), ("skip_maps", 0)):
+        if key in spec and not _whole(spec[key], least):
+            raise DareError(f"sweep file {path}: {key!r} must be a whole number >= {least}, got {spec[key]!r}")
+    grid = spec["grid"]
+    for v in grid.get("seed", []) if isinstance(grid.get("seed"), list) else []:
+        if not _whole(v, 0):
+            raise DareError(f"sweep file {path}: grid 'seed' holds {v!r}, not a whole number >= 0")
+    for v in grid.get("lr", []) if isinstance(grid.get("lr"), list) else []:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise DareError(f"sweep file {path}: grid 'lr' holds {v!r}, not a positive number")
     return spec
+
+
+def _whole(v, least: int) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= least
 
 
 def run_name(point: dict) -> str:
