@@ -223,6 +223,12 @@ def test_train_export_cli(capsys, tiny_corpus, tmp_path):
         rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad"), "--config",
                          "test", "--steps", "2", "--set", item)
         assert rc == 1 and err.strip().splitlines() == [f"dare-jax: error: {want}"], (item, err)
+    # a start refused for its --init file leaves no run folder to block the corrected command
+    junk = tmp_path / "junk.npz"
+    junk.write_text("not weights")
+    rc, _, err = run(capsys, "train", "--data", str(tiny_corpus), "--out", str(tmp_path / "bad_init"), "--config",
+                     "test", "--steps", "2", "--init", str(junk))
+    assert rc == 1 and "not a whole zip archive" in err and not (tmp_path / "bad_init").exists()
 
 
 def test_card_remakes_the_corpus_commands():
@@ -317,6 +323,36 @@ def test_numeric_flags_out_of_range_are_one_line(capsys, tmp_path, dare_maps_dir
     lines = err.strip().splitlines()
     assert rc == 1 and len(lines) == 1 and lines[0].startswith(f"dare-jax: error: {flag}"), err
     assert not (tmp_path / "corpus").exists() and not (tmp_path / "run").exists()  # nothing written
+
+
+@pytest.mark.parametrize("argv, want", [
+    (("evaluate", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("demo", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("demos", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("maps", "generate", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("train", "--data", "CORPUS", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("distill", "TEACHER", "--data", "CORPUS", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("sweep", "SWEEP", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("train-rl", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("export-onboard", "TEACHER", "--out", "FILE"), "--out FILE is a file, not a folder"),
+    (("evaluate", "--out", "FILE/sub"), "--out FILE/sub: FILE is a file, not a folder"),
+    (("export", "RUN", "--out", "DIR"), "--out DIR is a folder; it names the file to write"),
+    (("export-rl", "RUN", "--out", "DIR"), "--out DIR is a folder; it names the file to write"),
+])
+def test_an_out_of_the_wrong_kind_is_one_line(capsys, tmp_path, argv, want):
+    """An --out that cannot be written (a file where a folder goes, a folder where a file
+    goes, a file among its parents) stops the command before it runs, in one line; the file
+    there is left as it was."""
+    (tmp_path / "file").write_text("keep")
+    (tmp_path / "dir").mkdir()
+    subst = {"FILE": str(tmp_path / "file"), "FILE/sub": str(tmp_path / "file" / "sub"), "DIR": str(tmp_path / "dir"),
+             "CORPUS": str(tmp_path / "corpus"), "TEACHER": str(tmp_path / "t.npz"), "RUN": str(tmp_path / "run"),
+             "SWEEP": str(tmp_path / "s.json")}
+    rc, _, err = run(capsys, *[subst.get(a, a) for a in argv])
+    for k in ("FILE/sub", "FILE", "DIR"):
+        want = want.replace(k, subst[k])
+    assert rc == 1 and err.strip().splitlines() == [f"dare-jax: error: {want}"], err
+    assert (tmp_path / "file").read_text() == "keep" and not any((tmp_path / "dir").iterdir())
 
 
 def test_every_command_that_runs_episodes_caps_them_at_the_same_step():

@@ -16,6 +16,7 @@ import inspect
 import math
 import typing
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Literal
 
 from dare_jax.core.errors import DareError
@@ -110,14 +111,39 @@ def check(name: str, value) -> None:
                 raise DareError(f"{flag(name)} {why}")
 
 
+# the commands whose --out is a file to write (every other command's --out is a folder)
+OUT_FILES = ("export", "export_rl")
+
+
+def check_out(command: str, out) -> None:
+    """Raise a DareError naming ``--out`` when it cannot be written as the command's output:
+    a folder where a file is written, a file where a folder is, or a file among its parents."""
+    if out is None:
+        return
+    out = Path(out)
+    if command in OUT_FILES:
+        if out.is_dir():
+            raise DareError(f"--out {out} is a folder; it names the file to write")
+    elif out.exists() and not out.is_dir():
+        raise DareError(f"--out {out} is a file, not a folder")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DareError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
 def checked(fn: Callable) -> Callable:
-    """``fn`` with its numeric arguments range-checked first (same signature, for tyro)."""
+    """``fn`` with its numeric arguments range-checked first, and its ``--out`` (``check_out``)
+    (same signature, for tyro)."""
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
         bound = inspect.signature(fn).bind(*args, **kwargs)
         for name, value in bound.arguments.items():
             check(name, value)
+        if fn.__name__ != "replay":  # replay's OUT, a positional bag, is checked by replay
+            check_out(fn.__name__, bound.arguments.get("out"))
         return fn(*args, **kwargs)
 
     return run

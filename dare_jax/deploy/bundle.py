@@ -147,6 +147,8 @@ def export_onboard(weights: Path, out: Path, seed: int = 0, force: bool = False)
     except OnboardError as e:
         raise DareError(f"{weights}: the onboard planner cannot run these weights: {e}") from None
     out = Path(out)
+    if out.exists() and not out.is_dir():  # --force replaces a bundle folder, never a file
+        raise DareError(f"--out {out} is a file, not a folder for the bundle")
     if out.exists() and any(out.iterdir()) and not force:
         raise DareError(f"{out} exists and is not empty; choose a new --out or pass --force")
     files = module_closure()

@@ -285,6 +285,7 @@ class Plan:
     n_dev: int
     roll_maps: str | None
     teacher: "Teacher | None" = None
+    created: list[Path] = dataclasses.field(default_factory=list)  # run folders this start made
 
 
 @dataclasses.dataclass
@@ -362,9 +363,10 @@ def configs(config: str, overrides: dict | None, steps: int | None,
     return mc, tc
 
 
-def prepare_run_folder(out: Path, want: dict, resume: bool) -> None:
+def prepare_run_folder(out: Path, want: dict, resume: bool) -> bool:
     """Creates ``out`` and writes ``want`` as its config, or checks that the config already
-    there is ``want`` (which needs ``resume``); a non-empty folder without one cannot be resumed."""
+    there is ``want`` (which needs ``resume``); a non-empty folder without one cannot be resumed.
+    Returns whether it wrote the config (a new run)."""
     from dare_jax.runs.runtime import sync_processes
 
     out.mkdir(parents=True, exist_ok=True)
@@ -381,6 +383,21 @@ def prepare_run_folder(out: Path, want: dict, resume: bool) -> None:
     if write and is_primary():
         (out / CONFIG_FILE).write_text(json.dumps(want, indent=2))
     sync_processes(f"prepared {out}")
+    return write
+
+
+def discard_new_runs(folders: list[Path]) -> None:
+    """Takes back what ``prepare_run_folder`` and the checkpoint managers wrote for new runs
+    that never trained a step (their config; the folders, when nothing else is in them), so
+    that a start refused for its input (a bad ``--init`` file) leaves no run that blocks the
+    corrected command. Returns nothing."""
+    if not is_primary():
+        return
+    for out in folders:
+        (out / CONFIG_FILE).unlink(missing_ok=True)
+        for d in (out / "checkpoints", out):
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
 
 
 def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: int | None, resume: bool,
@@ -435,6 +452,7 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
     train_r.verify()
     if len(train_r) < tc.batch_size:
         raise DareError(f"corpus {data[0]}: {len(train_r)} training samples, fewer than one batch of {tc.batch_size}")
+    created = []
     for r in runs:
         want = {"preset": config, "model": mc.to_dict(), "train": tc.to_dict(), "env": cfg.to_dict(),
                 "data": [str(p) for p in data], "corpus": corpus_fingerprint(manifests), "seed": r.seed, "lr": r.lr}
@@ -442,12 +460,13 @@ def prepare_runs(config: str, data: list[Path], runs: list[RunSpec], *, steps: i
             want["init"] = str(init)
         if tea is not None:
             want["teacher"] = {"path": tea.path, "sha256": file_sha256(Path(tea.path)), "model": tea.mc.to_dict()}
-        prepare_run_folder(r.out, want, resume)
+        if prepare_run_folder(r.out, want, resume):
+            created.append(r.out)
     roll_maps = rollout_maps if rollout_maps is not None else default_rollout_maps(manifests)
     if tc.rollout_every and roll_maps is None and is_primary():
         print(f"dare-jax: no closed-loop checks (every {tc.rollout_every} steps): the corpora name no single map "
               "source; --rollout-maps MAPS names one", file=sys.stderr, flush=True)
-    return Plan(config, mc, tc, cfg, data, manifests, train_r, val_r, n_dev, roll_maps, tea)
+    return Plan(config, mc, tc, cfg, data, manifests, train_r, val_r, n_dev, roll_maps, tea, created)
 
 
 def restore_or_init(plan: Plan, runs: list[RunSpec], *, resume: bool, init: str | None,
@@ -658,7 +677,11 @@ def train(config: str, data: list[Path], runs: list[RunSpec], steps: int | None 
     plots, summaries)."""
     plan = prepare_runs(config, data, runs, steps=steps, resume=resume, overrides=overrides, init=init,
                         rollout_maps=rollout_maps, teacher=teacher)
-    group = restore_or_init(plan, runs, resume=resume, init=init, stop_at=stop_at)
+    try:
+        group = restore_or_init(plan, runs, resume=resume, init=init, stop_at=stop_at)
+    except DareError:
+        discard_new_runs(plan.created)
+        raise
     batches = make_batches(plan, group)
     group.logs = [RunLog(r.out) for r in runs]
     t0 = time.perf_counter()
