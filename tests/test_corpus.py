@@ -297,6 +297,31 @@ def test_manifest_and_config_errors(tmp_path):
         CorpusReader(d, CFG, split="test")
 
 
+def test_info_lists_missing_shards_and_verify_finds_corrupt_ones(tmp_path, capsys):
+    """``corpus_info`` names a shard file that is not there from the manifest alone; with
+    ``verify`` it checksums every shard and names the corrupt ones. ``demos info`` prints the
+    summary and then ends with one line and exit status 1 when any is missing or corrupt."""
+    from dare_jax import cli
+
+    d = write(tmp_path / "c", episodes(range(6)))  # three shards of two episodes
+    files = sorted(d.glob("shard-*.npz"))
+    ok = corpus_info(d, verify=True)
+    assert len(files) == 3 and ok["missing_shards"] == [] and ok["corrupt_shards"] == []
+    assert "corrupt_shards" not in corpus_info(d)
+    files[1].write_bytes(files[1].read_bytes()[:-10])  # cut short, as by a broken copy
+    files[2].unlink()
+    info = corpus_info(d)
+    assert info["missing_shards"] == [str(files[2])] and info["episodes"] == 6
+    assert corpus_info(d, verify=True)["corrupt_shards"] == [str(files[1])]
+    assert cli.main(["demos", "info", str(d), "--json"]) == 1
+    out, err = capsys.readouterr()
+    assert json.loads(out)["missing_shards"] == [str(files[2])]
+    assert err.strip() == f"dare-jax: error: corpus {d}: 1 missing of 3 shards (first: {files[2]})"
+    assert cli.main(["demos", "info", str(d), "--verify", "--json"]) == 1
+    assert capsys.readouterr().err.strip() == (f"dare-jax: error: corpus {d}: 1 missing and 1 corrupt of 3 shards "
+                                               f"(first: {files[2]})")
+
+
 def test_empty_corpus(tmp_path):
     CorpusWriter(tmp_path / "e", CFG, META).close()
     with pytest.raises(DareError, match="holds no episodes"):

@@ -81,14 +81,24 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
     print(json.dumps(finite_or_none(res)))
 
 
-def info(corpus: tyro.conf.Positional[list[Path]],
+def info(corpus: tyro.conf.Positional[list[Path]], verify: bool = False,
          json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Counts and statistics of one or more corpus folders.
+    """Counts and statistics of one or more corpus folders, from their manifests; a shard
+    file that is missing (or, with ``--verify``, corrupt) ends it with exit status 1.
 
     Args:
         corpus: corpus folders.
+        verify: read every shard and check its size and sha256 against the manifest (a
+            corpus copied between machines, before hours of training on it).
         json_out: one JSON line instead of indented JSON.
     """
     from dare_jax.data.info import corpus_info
 
-    print(json.dumps(corpus_info(corpus), indent=None if json_out else 2))
+    res = corpus_info(corpus, verify=verify)
+    print(json.dumps(res, indent=None if json_out else 2), flush=True)
+    bad = res["missing_shards"] + res.get("corrupt_shards", [])
+    if bad:
+        what = " and ".join(f"{len(res[k])} {k.split('_')[0]}" for k in ("missing_shards", "corrupt_shards")
+                            if res.get(k))
+        raise DareError(f"corpus {', '.join(map(str, corpus))}: {what} of {res['shards']} shards "
+                        f"(first: {bad[0]})")
