@@ -56,11 +56,12 @@ def planners(planners: str = "nearest,utility,nbvp,tare", batch: int = 64, maps:
 def expert(maps: str = "generated:16:0", batch: tuple[int, ...] = (1, 16), episodes: int = 32,
            max_steps: int = STEP_CAP, seed: int = 0, workers: int | None = None,
            json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Ground-truth planner: episodes per hour and seconds per planning step at each batch
-    size, in batches as ``demos`` runs them and, beside that, streamed (a slot refilled as
-    its episode ends); then the same episodes split over ``--workers`` single-threaded
-    processes side by side at batch 1, as ``demos --workers`` runs them. The headline is
-    the fastest of these.
+    """Ground-truth planner: episodes per hour and seconds per planning step, batched and over workers.
+
+    At each batch size, in batches as ``demos`` runs them and, beside that, streamed (a slot
+    refilled as its episode ends); then the same episodes split over ``--workers``
+    single-threaded processes side by side at batch 1, as ``demos --workers`` runs them.
+    The headline is the fastest of these.
 
     Args:
         maps: the maps (a folder, a file or ``generated:N:SEED``), taken in turn by the episodes.

@@ -37,9 +37,12 @@ class Command:
 
     @property
     def summary(self) -> str:
-        """The first line of the command's docstring (its line in ``dare-jax --help``)."""
+        """The first sentence of the command's docstring, over as many lines as it takes (its
+        line in ``dare-jax --help``)."""
         doc = (self.run.__doc__ or "").strip()
-        return doc.splitlines()[0] if doc else ""
+        para = " ".join(line.strip() for line in doc.split("\n\n")[0].splitlines())
+        end = para.find(". ")
+        return para if end < 0 else para[:end + 1]
 
 
 COMMANDS: tuple[Command, ...] = (

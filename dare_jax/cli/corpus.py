@@ -83,8 +83,10 @@ def demos(maps: str = "generated:64:0", episodes: int = 64, seed: int = 0, out: 
 
 def info(corpus: tyro.conf.Positional[list[Path]], verify: bool = False,
          json_out: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """Counts and statistics of one or more corpus folders, from their manifests; a shard
-    file that is missing (or, with ``--verify``, corrupt) ends it with exit status 1.
+    """Counts and statistics of one or more corpus folders (``--verify``: checksum every shard).
+
+    From the manifests; a shard file that is missing (or, with ``--verify``, corrupt) ends it
+    with exit status 1 after the summary.
 
     Args:
         corpus: corpus folders.
