@@ -9,6 +9,7 @@ import pytest
 from scipy import stats
 
 from dare_jax.core.config import EnvConfig
+from dare_jax.core.errors import DareError
 from dare_jax.evaluation.harness import evaluate
 from dare_jax.evaluation.stats import (
     gap,
@@ -136,6 +137,28 @@ def test_evaluate_writes_outputs(tmp_path):
     assert (tmp_path / "distances.png").stat().st_size > 1000
     assert (tmp_path / "gifs" / "nearest" / "gen0_0.gif").stat().st_size > 1000
     assert data["config"]["max_steps"] == 6 and res["config"]["n_maps"] == 3
+
+
+def test_evaluate_resume_takes_the_planners_results_json_holds(tmp_path):
+    """``resume``: a planner results.json holds for the same settings is taken from it (not run
+    again), a new one runs, the file's other planners stay; other settings are refused."""
+    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0)
+    path = tmp_path / "results.json"
+    data = json.loads(path.read_text())
+    data["planners"]["nearest"]["wall_s"] = -1.0  # a mark: a planner run again loses it
+    path.write_text(json.dumps(data))
+    res = evaluate(["utility", "nearest"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
+    assert res["planners"]["nearest"]["wall_s"] == -1.0 and res["planners"]["utility"]["wall_s"] > 0
+    assert json.loads(path.read_text())["planners"]["nearest"]["wall_s"] == -1.0
+    res = evaluate(["utility"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
+    assert set(res["planners"]) == {"nearest", "utility"}  # nothing written is lost
+    assert evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0)["planners"]["nearest"]["wall_s"] > 0
+    with pytest.raises(DareError, match=r"--resume: .*results.json was made with other settings \(seed\)"):
+        evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=1, resume=True)
+    path.write_text("{ cut")
+    with pytest.raises(DareError, match="is not a results file"):
+        evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
 
 
 def test_gif_frames_say_what_they_show(tmp_path):

@@ -45,7 +45,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
              weights: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
              sampler: Literal["ddim", "ddpm"] = "ddim", ddim_steps: int | None = None, votes: int | None = None,
              temperature: float | None = None, hot_after: int | None = None, skip_maps: int = 0,
-             pick: Literal["majority", "head", "head-escape"] | None = None) -> None:
+             pick: Literal["majority", "head", "head-escape"] | None = None, resume: bool = False) -> None:
     """Evaluate planners on a map set: results.json, table.md, distances.png (and GIFs).
 
     The learned planners ``dare`` and ``ariadne`` run their shipped weights unless
@@ -82,6 +82,10 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
             hot_after times or more); not in the paper; unset: the file's.
         skip_maps: leave out the first N maps (``--skip-maps 100 --limit 100`` on the DARE
             train maps: the 100 tuning maps after the 100 evaluation stand-ins).
+        resume: take the planners OUT/results.json already holds (written after each one)
+            for the same settings, maps, options and weights instead of running them again:
+            rerun a stopped evaluation with ``--resume`` and only the planners it had not
+            finished run.
     """
     import dataclasses
 
@@ -97,7 +101,7 @@ def evaluate(planners: str = "nearest,utility", maps: str = "generated:16:0", ou
                      "temperature": temperature, "hot_after": hot_after, "pick": pick},
             "ariadne": {"weights": files.get("ariadne")}}
     run(names, maps, out, cfg, seed=seed, limit=limit, batch=batch, gif=gif, gif_limit=gif_limit, versus=versus,
-        planner_options=opts, skip=skip_maps)
+        planner_options=opts, skip=skip_maps, resume=resume)
     print((out / "table.md").read_text())
     print(f"wrote {out}/results.json, table.md, distances.png" + (", gifs/" if gif else ""))
 

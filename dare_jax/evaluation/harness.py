@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -81,9 +82,34 @@ def recorded_options(pname: str, planner_options: dict | None) -> dict:
     return opts
 
 
+def resumable(out: Path, config: dict) -> dict:
+    """The planners' entries of ``out/results.json`` when it was made with ``config`` (the
+    maps, seed, cap, batch, device, ...), to reuse; none when there is no such file. A file
+    made with other settings is an error naming them."""
+    path = Path(out) / "results.json"
+    if not path.is_file():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+        had = old["config"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise DareError(f"--resume: {path} is not a results file ({type(e).__name__}: {e})") from None
+    differ = sorted(k for k in set(had) | set(config) if had.get(k) != config.get(k))
+    if differ:
+        raise DareError(f"--resume: {path} was made with other settings ({', '.join(differ)}); "
+                        f"leave out --resume to start afresh, or choose another --out")
+    return old.get("planners", {})
+
+
 def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: int = 0,
              limit: int | None = None, batch: int = 64, gif: bool = False, gif_limit: int | None = None,
-             versus: str | None = None, planner_options: dict | None = None, skip: int = 0) -> dict:
+             versus: str | None = None, planner_options: dict | None = None, skip: int = 0,
+             resume: bool = False) -> dict:
+    """Every planner on the maps, with the same keys (a paired comparison); ``out`` gets
+    results.json, table.md and distances.png after each planner. ``resume``: a planner that
+    ``out/results.json`` already holds, for the same settings, maps, options and weights
+    (and with its GIFs, when asked for), is taken from it instead of run again; the file's
+    other planners are kept."""
     if not planners:
         raise DareError("no planners given")
     planner_objs = {p: get_planner(p, cfg, **(planner_options or {}).get(p, {})) for p in planners}
@@ -97,9 +123,19 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
     }}
     if versus is not None and versus not in planners:
         raise DareError(f"--versus {versus!r} is not among the planners {', '.join(planners)}")
+    done = resumable(out, json.loads(json.dumps(results["config"]))) if resume else {}
+    # every planner of the file stays in it until it is run again (each entry names the
+    # options it ran with): a stop while another planner runs loses none of them
+    results["planners"].update(done)
     total = len(names) * len(planners)
     with tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True) as bar:
         for pname, planner in planner_objs.items():
+            prior = done.get(pname)
+            if prior is not None and prior.get("options") == json.loads(json.dumps(recorded_options(
+                    pname, planner_options))) and [e["map"] for e in prior.get("episodes", [])] == list(names) \
+                    and (not gif or (out / "gifs" / pname).is_dir()):
+                bar.update(len(names))
+                continue
             t0 = time.perf_counter()
             res, traces = run_planner(planner, free, start, cfg, seed, min(batch, len(names)), gif, bar)
             wall = time.perf_counter() - t0
@@ -126,6 +162,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
             if gif:
                 _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit, pname)
             report.finish(results, out, versus=versus)  # after every planner: partial results survive
+    report.finish(results, out, versus=versus)  # (all of them taken from the file: the tables anew)
     return results
 
 

@@ -120,6 +120,8 @@ def finish(results: dict, out: Path, versus: str | None = None) -> None:
     out = Path(out)
     v, comp = comparisons(results, versus)
     results["comparisons"] = {"versus": v, "planners": comp}
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=1))
+    tmp.replace(out / "results.json")  # whole or not at all: `evaluate --resume` reads it back
     (out / "table.md").write_text(markdown_table(results, versus))
     bar_chart(results, out / "distances.png")
