@@ -542,7 +542,7 @@ def test_recipe_parses_and_makes_its_own_inputs(monkeypatch, capsys, tmp_path, s
                  args["eval_results"].parent if args.get("eval_results") else None]
         for path in filter(None, reads):
             assert str(path) in made, f"{name} reads {path}, which no earlier step makes"
-        assert name in ("export", "evaluate") or args.get("resume", name == "demos"), f"{name} does not resume"
+        assert name == "export" or args.get("resume", name == "demos"), f"{name} does not resume"
         made.add(str(args["out"]))
     # the last two exports rewrite the two files' cards: their evaluation and the recipe as their Reproduce
     assert [str(c[1]["out"]) for c in calls[-2:]] == [str(calls[5][1]["out"]), str(calls[7][1]["out"])]

@@ -123,7 +123,7 @@ for who in teacher student; do
     w=weights/dare_cpu.npz
     [[ $who == student ]] && w=weights/dare_cpu_1step.npz
     step $who-eval evaluate --planners dare,tare,utility,optimal --weights "dare=$w" --maps "$M" --limit $EVAL_MAPS \
-        --max-steps 256 --batch 50 --seed 0 --out "eval/$who"
+        --max-steps 256 --batch 50 --seed 0 --out "eval/$who" --resume
 done
 if [[ -z $DRY && ! -e $R/done/student-card ]]; then
     awk -F'\t' -v folder="$R" '{s += $2} END {
