@@ -125,8 +125,12 @@ def test_train_rl_resume_is_exact_and_cli_works(tmp_path, monkeypatch, cli_run):
     card = w.with_suffix(".md").read_text()
     assert "iteration 6" in card and "dare-jax train-rl --out" in card and f"environment steps | {6 * RC.n_envs * RC.collect_steps} " in card
     assert "environment steps/s with the updates" in card and "--set" not in card
-    with pytest.raises(DareError, match="ARiADNE weights"):
+    with pytest.raises(DareError, match=r"holds ARiADNE weights, not DARE's \(planner 'ariadne' runs them\)"):
         get_planner("dare", CFG, weights=str(w))
+    from dare_jax.onboard.planner import OnboardPlanner, OnboardWeightsError
+
+    with pytest.raises(OnboardWeightsError, match="^these are ARiADNE weights; the onboard planner runs DARE's$"):
+        OnboardPlanner.from_file(w)
     from dare_jax.core.weights import write_weights
     from dare_jax.rl.export import load_policy_file
 

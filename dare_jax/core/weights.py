@@ -32,6 +32,13 @@ from dare_jax.core.actions import action_decoding
 FORMAT = "dare_jax.weights"
 FORMAT_VERSION = 1
 MANIFEST_KEY = "__manifest__"
+# the manifest's model["kind"] of an ARiADNE policy file (a DARE file's model has no kind)
+ARIADNE_KIND = "ariadne"
+
+
+def is_ariadne_file(manifest: dict) -> bool:
+    """Whether a weight file's manifest is an ARiADNE policy's (``export-rl``), not DARE's."""
+    return isinstance(manifest.get("model"), dict) and manifest["model"].get("kind") == ARIADNE_KIND
 
 
 class WeightsError(ValueError):

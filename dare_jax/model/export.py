@@ -17,6 +17,7 @@ from dare_jax.core.weights import (
     SamplerError,
     WeightsError,
     flatten,
+    is_ariadne_file,
     read_weights,
     sampler_settings,
     unflatten,
@@ -91,8 +92,8 @@ def load_weights(path, cfg: EnvConfig | None = None) -> tuple[ModelConfig, dict,
         arrays, manifest = read_weights(p)
     except WeightsError as e:
         raise DareError(str(e)) from None
-    if isinstance(manifest.get("model"), dict) and manifest["model"].get("kind") == "ariadne":
-        raise DareError(f"{p} holds ARiADNE weights, not DARE's: use planner 'ariadne'")
+    if is_ariadne_file(manifest):
+        raise DareError(f"{p} holds ARiADNE weights, not DARE's (planner 'ariadne' runs them)")
     mc = ModelConfig.from_dict(manifest["model"])
     check_graph(manifest["graph"], cfg, str(p))
     return mc, jax.tree_util.tree_map(jnp.asarray, unflatten(arrays)), manifest

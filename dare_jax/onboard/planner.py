@@ -41,6 +41,7 @@ from dare_jax.core.weights import (
     HEAD_PICKS,
     SamplerError,
     WeightsError,
+    is_ariadne_file,
     read_weights,
     sampler_settings,
     unflatten,
@@ -122,6 +123,8 @@ class OnboardPlanner:
                  seed: int | None = 0, robot_search_cells: int = 1, max_frontiers: int | None = None,
                  votes: int | None = None, temperature: float | None = None, hot_after: int | None = None,
                  pick: str | None = None):
+        if is_ariadne_file(manifest):
+            raise OnboardWeightsError("these are ARiADNE weights; the onboard planner runs DARE's")
         try:
             self.mc = ModelConfig.from_dict(manifest["model"])
             sched = np.asarray(manifest["schedule"]["alphas_cumprod"], np.float32)

@@ -18,15 +18,16 @@ import numpy as np
 from dare_jax.core.config import EnvConfig
 from dare_jax.core.errors import DareError
 from dare_jax.core.weights import (
+    ARIADNE_KIND,
     WeightsError,
     flatten,
+    is_ariadne_file,
     read_weights,
     unflatten,
     write_weights,
 )
 from dare_jax.rl.config import RLConfig
 
-KIND = "ariadne"
 
 
 def _to_dict(tree):
@@ -42,12 +43,8 @@ def export_policy(run: Path, out: Path) -> tuple[Path, dict]:
     meta = {"run": str(run), "iterations": info["step"], "preset": raw.get("preset"), "maps": raw.get("maps"),
             "seed": raw.get("seed"), "env_steps": info["env_steps"], "updates": info["updates"]}
     arrays = flatten(jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), _to_dict(params)))
-    path = write_weights(out, arrays, {"kind": KIND, "rl": rc.to_dict()}, env_cfg.to_dict(), {"kind": "none"}, meta)
+    path = write_weights(out, arrays, {"kind": ARIADNE_KIND, "rl": rc.to_dict()}, env_cfg.to_dict(), {"kind": "none"}, meta)
     return path, meta
-
-
-def is_ariadne_file(manifest: dict) -> bool:
-    return isinstance(manifest.get("model"), dict) and manifest["model"].get("kind") == KIND
 
 
 def load_policy_file(path, cfg: EnvConfig | None = None) -> tuple[RLConfig, dict, dict]:
