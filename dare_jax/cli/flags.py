@@ -111,17 +111,19 @@ def check(name: str, value) -> None:
                 raise DareError(f"{flag(name)} {why}")
 
 
-# the commands whose --out is a file to write (every other command's --out is a folder)
-OUT_FILES = ("export", "export_rl")
+# what a command's ``out`` names, where it is not a folder: a file to write, or (``None``)
+# something the command checks itself (replay's OUT, a new bag)
+OUT_KINDS = {"export": "file", "export_rl": "file", "replay": None}
 
 
 def check_out(command: str, out) -> None:
     """Raise a DareError naming ``--out`` when it cannot be written as the command's output:
     a folder where a file is written, a file where a folder is, or a file among its parents."""
-    if out is None:
+    kind = OUT_KINDS.get(command, "folder")
+    if out is None or kind is None:
         return
     out = Path(out)
-    if command in OUT_FILES:
+    if kind == "file":
         if out.is_dir():
             raise DareError(f"--out {out} is a folder; it names the file to write")
     elif out.exists() and not out.is_dir():
@@ -142,8 +144,7 @@ def checked(fn: Callable) -> Callable:
         bound = inspect.signature(fn).bind(*args, **kwargs)
         for name, value in bound.arguments.items():
             check(name, value)
-        if fn.__name__ != "replay":  # replay's OUT, a positional bag, is checked by replay
-            check_out(fn.__name__, bound.arguments.get("out"))
+        check_out(fn.__name__, bound.arguments.get("out"))
         return fn(*args, **kwargs)
 
     return run

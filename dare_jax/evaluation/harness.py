@@ -128,6 +128,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
     # options it ran with): a stop while another planner runs loses none of them
     results["planners"].update(done)
     total = len(names) * len(planners)
+    stale = False  # planners taken from the file since the tables were last written
     with tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True) as bar:
         for pname, planner in planner_objs.items():
             prior = done.get(pname)
@@ -135,6 +136,7 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
                     pname, planner_options))) and [e["map"] for e in prior.get("episodes", [])] == list(names) \
                     and (not gif or (out / "gifs" / pname).is_dir()):
                 bar.update(len(names))
+                stale = True
                 continue
             t0 = time.perf_counter()
             res, traces = run_planner(planner, free, start, cfg, seed, min(batch, len(names)), gif, bar)
@@ -162,7 +164,9 @@ def evaluate(planners: list[str], maps: str, out: Path, cfg: EnvConfig, seed: in
             if gif:
                 _write_gifs(out / "gifs" / pname, names, free, start, traces, cfg, gif_limit, pname)
             report.finish(results, out, versus=versus)  # after every planner: partial results survive
-    report.finish(results, out, versus=versus)  # (all of them taken from the file: the tables anew)
+            stale = False
+    if stale:  # the last planners came from the file: their tables, with the comparisons anew
+        report.finish(results, out, versus=versus)
     return results
 
 
