@@ -97,6 +97,44 @@ def test_unknown_command_and_planner(capsys, tmp_path):
     assert rc == 1 and "unknown planner 'bogus'" in err and len(err.strip().splitlines()) == 1
 
 
+
+@pytest.mark.parametrize("argv, says", [
+    (["evaluate", "--max-step", "5"], "--max-step is not a flag of dare-jax evaluate (did you mean --max-steps?)"),
+    (["bench", "train", "--bogus"], "--bogus is not a flag of dare-jax bench train (`dare-jax bench train --help`"),
+    (["evaluate", "--max-steps", "abc"], "--max-steps 'abc' is not a whole number"),
+    (["demos", "--episodes", "2.5"], "--episodes '2.5' is not a whole number"),
+    (["evaluate", "--temperature", "warm"], "--temperature 'warm' is not a number"),
+    (["train", "--config", "huge"], "--config 'huge' is not one of paper, cpu, test"),
+    (["evaluate", "--gif", "3"], "--gif is a switch and takes no value (got '3')"),
+    (["evaluate", "--no-gif=3"], "--no-gif is a switch and takes no value (got '3')"),
+    (["evaluate", "--out"], "--out needs a value"),
+    (["export"], "dare-jax export needs PATH"),
+    (["maps", "info"], "dare-jax maps info needs PATH"),
+    (["export", "a", "b"], "dare-jax export takes no argument 'b'"),
+    (["maps"], "dare-jax maps needs a command: generate, info"),
+    (["maps", "nope"], "'nope' is not a command of dare-jax maps; choose from generate, info"),
+])
+def test_a_command_line_the_parser_rejects_is_one_line(capsys, argv, says):
+    """A mistyped flag, a value of the wrong type or outside the choices, a missing argument:
+    one line naming it, exit status 2, and the command does not start."""
+    rc, out, err = run(capsys, *argv)
+    assert rc == 2 and out == ""
+    assert err.startswith(f"dare-jax: error: {says}") and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_flags_a_mistyped_one_is_matched_against_are_the_commands(capsys):
+    from dare_jax.cli.commands import COMMANDS
+    from dare_jax.cli.parse_errors import flags_of
+
+    flags, switches = flags_of({c.words: c for c in COMMANDS}["evaluate"].run)
+    assert {"--max-steps", "--weights", "--gif", "--no-gif", "--resume"} <= set(flags)
+    assert switches == {"--gif", "--no-gif", "--resume", "--no-resume"}
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    shown = capsys.readouterr().out
+    missing = [f for f in flags if f"{f} " not in shown and f"{f}," not in shown]
+    assert not missing, missing
+
 EXPECTED_COMMANDS = {
     "maps generate", "maps info",
     "bench env", "bench planners", "bench expert", "bench rl", "bench onboard", "bench train", "bench infer",

@@ -24,6 +24,7 @@ import tyro
 
 from dare_jax.cli.commands import Command, first_words, groups, top_level, usage
 from dare_jax.cli.flags import checked
+from dare_jax.cli.parse_errors import UsageError, one_line_errors
 from dare_jax.core.errors import DareError
 from dare_jax.runs.runtime import configure_cpu_devices
 
@@ -51,8 +52,10 @@ def _setup(command: Command) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command line; returns the exit status: 0; 1 for a DareError, printed as one
-    ``dare-jax: error: ...`` line; 2 for an unknown command; 130 when interrupted. Bad flags
-    and ``--help`` of a command end in tyro's SystemExit (2 and 0)."""
+    ``dare-jax: error: ...`` line; 2 for an unknown command or a command line the flag parser
+    rejects (one such line where :mod:`~dare_jax.cli.parse_errors` knows the case, else
+    tyro's box and SystemExit(2)); 130 when interrupted. ``--help`` of a command ends in
+    tyro's SystemExit(0)."""
     configure_cpu_devices()  # before anything imports jax
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in HELP_FLAGS:
@@ -68,26 +71,38 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if head in grouped and head not in top:  # a group: tyro picks the command (and prints the group's help)
             command = grouped[head].get(rest[0]) if rest else None
+            if command is None and rest and not rest[0].startswith("-"):
+                print(f"dare-jax: error: {rest[0]!r} is not a command of dare-jax {head}; choose from "
+                      f"{', '.join(grouped[head])}", file=sys.stderr)
+                return 2
             if command is not None and not _asks_help(rest[1:]):
                 _setup(command)
-            tyro.extras.subcommand_cli_from_dict({n: checked(c.run) for n, c in grouped[head].items()},
-                                                 prog=f"dare-jax {head}", args=rest)
+            errors = (one_line_errors(f"dare-jax {head} {rest[0]}", rest[1:], command.run) if command is not None
+                      else one_line_errors(f"dare-jax {head}", rest, None))
+            with errors:
+                tyro.extras.subcommand_cli_from_dict({n: checked(c.run) for n, c in grouped[head].items()},
+                                                     prog=f"dare-jax {head}", args=rest)
         elif head in grouped and rest and rest[0] in grouped[head]:  # "demos info" beside "demos"
             command = grouped[head][rest[0]]
             if not _asks_help(rest[1:]):
                 _setup(command)
-            tyro.cli(checked(command.run), prog=f"dare-jax {head} {rest[0]}", args=rest[1:])
+            with one_line_errors(f"dare-jax {head} {rest[0]}", rest[1:], command.run):
+                tyro.cli(checked(command.run), prog=f"dare-jax {head} {rest[0]}", args=rest[1:])
         elif head in top:
             command = top[head]
             if not _asks_help(rest):
                 _setup(command)
-            tyro.cli(checked(command.run), prog=f"dare-jax {head}", args=rest)
+            with one_line_errors(f"dare-jax {head}", rest, command.run):
+                tyro.cli(checked(command.run), prog=f"dare-jax {head}", args=rest)
         else:
             print(f"dare-jax: unknown command {head!r}; choose from {', '.join(first_words())}", file=sys.stderr)
             return 2
     except DareError as e:
         print(f"dare-jax: error: {e}", file=sys.stderr)
         return 1
+    except UsageError as e:
+        print(f"dare-jax: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("dare-jax: interrupted", file=sys.stderr)
         return 130

@@ -1,0 +1,120 @@
+"""A command line the flag parser rejects, said in one line.
+
+tyro reports a bad command line in a box of several lines (the problem, the flag's help, a
+pointer to ``--help``). :func:`one_line_errors` turns the common cases into one line that
+names the flag and the problem: a flag the command does not have (with the nearest one it
+does), a value of the wrong type, a value outside a flag's choices, a missing argument.
+``main`` prints it as ``dare-jax: error: ...`` and exits with status 2.
+
+It listens through tyro's parse-error hook (``tyro._errors.on_parse_error``, tyro 1.0.17
+and later; private to tyro, hence the exact range in ``pyproject.toml``). Any case it does
+not recognise, or a tyro without the hook, keeps tyro's own box.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import inspect
+import re
+from typing import Callable, Iterator
+
+__all__ = ["UsageError", "flags_of", "one_line_errors"]
+
+
+class UsageError(Exception):
+    """A command line the parser rejected, as one line (exit status 2)."""
+
+
+def flags_of(fn: Callable) -> tuple[list[str], set[str]]:
+    """The ``--flags`` tyro makes of a command function's keyword parameters (a switch also
+    as ``--no-...``; positional parameters have none), and those of them that are switches."""
+    flags, switches = [], set()
+    for p in inspect.signature(fn).parameters.values():
+        if "Positional" in str(p.annotation):
+            continue
+        name = p.name.replace("_", "-")
+        flags.append("--" + name)
+        if p.annotation in (bool, "bool"):
+            flags.append("--no-" + name)
+            switches.update(("--" + name, "--no-" + name))
+    return flags, switches
+
+
+_NOT_A = ((re.compile(r"invalid literal for int\(\) with base 10: ('.*')"), "a whole number"),
+          (re.compile(r"could not convert string to float: ('.*')"), "a number"))
+
+
+def _name(arg) -> str:
+    """A flag as typed (``--max-steps``), a positional argument as its help shows it (``PATH``)."""
+    return str(arg.lowered.metavar) if arg.is_positional() else arg.display_name()
+
+
+def _nearest(token: str, flags: list[str]) -> str | None:
+    """The command's flag nearest to a mistyped one, compared without the dashes."""
+    bare = {f.lstrip("-"): f for f in flags}
+    near = difflib.get_close_matches(token.split("=")[0].lstrip("-"), list(bare), n=1, cutoff=0.8)
+    return bare[near[0]] if near else None
+
+
+def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | None:
+    """One line for a parse-error event, or None for tyro's own box."""
+    from tyro import _errors as te
+
+    flags, switches = flags_of(fn) if fn is not None else ([], set())
+    if isinstance(event, te.UnrecognizedArgs):
+        named = [t for t in event.tokens if t.startswith("-")]
+        if named:  # an unknown flag (the words after it are its values: not named)
+            near = _nearest(named[0], flags)
+            hint = f" (did you mean {near}?)" if near else f" (`{prog} --help` lists them)"
+            return f"{named[0]} is not a flag of {prog}{hint}"
+        word = event.tokens[0]
+        at = args.index(word) if word in args else -1
+        if at > 0 and args[at - 1] in switches:
+            return f"{args[at - 1]} is a switch and takes no value (got {word!r})"
+        for a in args:
+            if a.split("=")[0] in switches and "=" in a:
+                return f"{a.split('=')[0]} is a switch and takes no value (got {word!r})"
+        return f"{prog} takes no argument {word!r}"
+    if isinstance(event, te.InvalidChoice):
+        return f"{_name(event.argument)} {event.value!r} is not one of {', '.join(map(str, event.choices))}"
+    if isinstance(event, te.BadValue):
+        if event.reason == "too_few_values":
+            return f"{_name(event.argument)} needs a value"
+        return None
+    if isinstance(event, te.InstantiationFailure) and event.argument is not None:
+        flag = _name(event.argument)
+        for pattern, kind in _NOT_A:
+            m = pattern.search(event.message)
+            if m:
+                return f"{flag} {m.group(1)} is not {kind}"
+        return f"{flag}: {' '.join(event.message.split())}"
+    if isinstance(event, te.MissingArgs):
+        names = [_name(a.arg) for a in event.missing_arguments]
+        return f"{prog} needs {', '.join(names)} (`{prog} --help`)"
+    if isinstance(event, te.MissingSubcommand):
+        return f"{prog} needs a command: {', '.join(event.subcommand_spec.parser_from_name)}"
+    return None
+
+
+@contextlib.contextmanager
+def one_line_errors(prog: str, args: list[str], fn: Callable | None) -> Iterator[None]:
+    """Within this block, a command line ``args`` of ``prog`` that tyro rejects raises
+    :class:`UsageError` with one line; ``fn`` is the command's function (None while tyro is
+    still to choose it among a group's), whose flags name the nearest to a mistyped one."""
+    try:
+        from tyro._errors import on_parse_error
+    except ImportError:  # a tyro without the hook: its own box
+        yield
+        return
+
+    def hook(event) -> None:
+        try:
+            line = _describe(event, prog, args, fn)
+        except Exception:  # noqa: BLE001 - an event of another shape: tyro's own box says it
+            line = None
+        if line is not None:
+            raise UsageError(line)
+
+    with on_parse_error(hook):
+        yield
