@@ -111,6 +111,9 @@ def test_unknown_command_and_planner(capsys, tmp_path):
     (["export"], "dare-jax export needs PATH"),
     (["maps", "info"], "dare-jax maps info needs PATH"),
     (["export", "a", "b"], "dare-jax export takes no argument 'b'"),
+    (["train", "--dta", "corpus"], "--dta is not a flag of dare-jax train (did you mean --data?)"),
+    (["maps", "info", "--jsn"], "--jsn is not a flag of dare-jax maps info (did you mean --json?)"),
+    (["train", "--data", "c", "--out", "r", "--seed", "-1", "--bogus"], "--bogus is not a flag of dare-jax train"),
     (["maps"], "dare-jax maps needs a command: generate, info"),
     (["maps", "nope"], "'nope' is not a command of dare-jax maps; choose from generate, info"),
 ])
@@ -123,17 +126,25 @@ def test_a_command_line_the_parser_rejects_is_one_line(capsys, argv, says):
 
 
 def test_the_flags_a_mistyped_one_is_matched_against_are_the_commands(capsys):
+    """The flags a mistyped one is matched against are those the command's help lists."""
+    import re
+
     from dare_jax.cli.commands import COMMANDS
     from dare_jax.cli.parse_errors import flags_of
 
+    for c in COMMANDS:
+        with pytest.raises(SystemExit):
+            main([*c.words.split(), "--help"])
+        # the flag column of the options table (boxed on a terminal, plain here)
+        rows = [m.group(1) for m in re.finditer(r"^(?:│ |  )(-\S.*?)(?: {2,}|│|$)", capsys.readouterr().out, re.M)]
+        shown = {f for row in rows for f in re.findall(r"--[a-z][a-z0-9-]*", row)} - {"--help"}
+        flags, switches = flags_of(c.run)
+        assert set(flags) == shown, (c.words, set(flags) ^ shown)
+        assert switches <= shown and all(f"--no-{s[2:]}" in switches for s in switches if not s.startswith("--no-"))
     flags, switches = flags_of({c.words: c for c in COMMANDS}["evaluate"].run)
-    assert {"--max-steps", "--weights", "--gif", "--no-gif", "--resume"} <= set(flags)
     assert switches == {"--gif", "--no-gif", "--resume", "--no-resume"}
-    with pytest.raises(SystemExit):
-        main(["evaluate", "--help"])
-    shown = capsys.readouterr().out
-    missing = [f for f in flags if f"{f} " not in shown and f"{f}," not in shown]
-    assert not missing, missing
+
+
 
 EXPECTED_COMMANDS = {
     "maps generate", "maps info",

@@ -17,6 +17,7 @@ import contextlib
 import difflib
 import inspect
 import re
+import typing
 from typing import Callable, Iterator
 
 __all__ = ["UsageError", "flags_of", "one_line_errors"]
@@ -27,15 +28,21 @@ class UsageError(Exception):
 
 
 def flags_of(fn: Callable) -> tuple[list[str], set[str]]:
-    """The ``--flags`` tyro makes of a command function's keyword parameters (a switch also
-    as ``--no-...``; positional parameters have none), and those of them that are switches."""
+    """The ``--flags`` tyro makes of a command function's parameters, and those of them that
+    are switches: a parameter's name with dashes (or the name its ``tyro.conf.arg`` gives), a
+    switch also as ``--no-...``, and the aliases ``tyro.conf.arg`` gives; a
+    ``tyro.conf.Positional`` parameter has none."""
+    hints = typing.get_type_hints(fn, include_extras=True)
     flags, switches = [], set()
-    for p in inspect.signature(fn).parameters.values():
-        if "Positional" in str(p.annotation):
+    for name in inspect.signature(fn).parameters:
+        hint = hints.get(name)
+        meta = getattr(hint, "__metadata__", ())
+        if any("Positional" in repr(m) for m in meta):
             continue
-        name = p.name.replace("_", "-")
+        name = next((m.name for m in meta if getattr(m, "name", None)), name).replace("_", "-")
         flags.append("--" + name)
-        if p.annotation in (bool, "bool"):
+        flags.extend(a for m in meta for a in (getattr(m, "aliases", None) or ()))
+        if getattr(hint, "__origin__", hint) is bool:
             flags.append("--no-" + name)
             switches.update(("--" + name, "--no-" + name))
     return flags, switches
@@ -57,17 +64,37 @@ def _nearest(token: str, flags: list[str]) -> str | None:
     return bare[near[0]] if near else None
 
 
+def _not_a_flag(token: str, prog: str, flags: list[str]) -> str:
+    near = _nearest(token, flags)
+    hint = f" (did you mean {near}?)" if near else f" (`{prog} --help` lists them)"
+    return f"{token} is not a flag of {prog}{hint}"
+
+
+def _unknown_flag(args: list[str], flags: list[str]) -> str | None:
+    """The first of ``args`` that looks like a flag the command lacks (not a negative number)."""
+    for a in args:
+        if a.startswith("-") and a.split("=")[0] not in flags and not _NUMBER.fullmatch(a):
+            return a
+    return None
+
+
+_NUMBER = re.compile(r"-\d+(\.\d*)?([eE][-+]?\d+)?")
+
+
 def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | None:
     """One line for a parse-error event, or None for tyro's own box."""
     from tyro import _errors as te
 
     flags, switches = flags_of(fn) if fn is not None else ([], set())
+    # a missing argument beside a mistyped flag: the flag is the mistake to name
+    unknown = _unknown_flag(args, flags) if fn is not None else None
+    if unknown is not None and (isinstance(event, te.MissingArgs)
+                                or (isinstance(event, te.BadValue) and event.reason == "too_few_values")):
+        return _not_a_flag(unknown, prog, flags)
     if isinstance(event, te.UnrecognizedArgs):
         named = [t for t in event.tokens if t.startswith("-")]
         if named:  # an unknown flag (the words after it are its values: not named)
-            near = _nearest(named[0], flags)
-            hint = f" (did you mean {near}?)" if near else f" (`{prog} --help` lists them)"
-            return f"{named[0]} is not a flag of {prog}{hint}"
+            return _not_a_flag(named[0], prog, flags)
         word = event.tokens[0]
         at = args.index(word) if word in args else -1
         if at > 0 and args[at - 1] in switches:
@@ -80,6 +107,8 @@ def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | N
         return f"{_name(event.argument)} {event.value!r} is not one of {', '.join(map(str, event.choices))}"
     if isinstance(event, te.BadValue):
         if event.reason == "too_few_values":
+            if event.argument.is_positional():
+                return f"{prog} needs {_name(event.argument)} (`{prog} --help`)"
             return f"{_name(event.argument)} needs a value"
         return None
     if isinstance(event, te.InstantiationFailure) and event.argument is not None:
