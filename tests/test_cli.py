@@ -111,6 +111,7 @@ def test_unknown_command_and_planner(capsys, tmp_path):
     (["export"], "dare-jax export needs PATH"),
     (["maps", "info"], "dare-jax maps info needs PATH"),
     (["export", "a", "b"], "dare-jax export takes no argument 'b'"),
+    (["demos", "inf"], "dare-jax demos takes no argument 'inf'; its sub-commands: dare-jax demos info"),
     (["train", "--dta", "corpus"], "--dta is not a flag of dare-jax train (did you mean --data?)"),
     (["maps", "info", "--jsn"], "--jsn is not a flag of dare-jax maps info (did you mean --json?)"),
     (["train", "--data", "c", "--out", "r", "--seed", "-1", "--bogus"], "--bogus is not a flag of dare-jax train"),

@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
             command = top[head]
             if not _asks_help(rest):
                 _setup(command)
-            with one_line_errors(f"dare-jax {head}", rest, command.run):
+            with one_line_errors(f"dare-jax {head}", rest, command.run,
+                                 tuple(f"dare-jax {head} {s}" for s in grouped.get(head, {}))):
                 tyro.cli(checked(command.run), prog=f"dare-jax {head}", args=rest)
         else:
             print(f"dare-jax: unknown command {head!r}; choose from {', '.join(first_words())}", file=sys.stderr)

@@ -81,7 +81,7 @@ def _unknown_flag(args: list[str], flags: list[str]) -> str | None:
 _NUMBER = re.compile(r"-\d+(\.\d*)?([eE][-+]?\d+)?")
 
 
-def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | None:
+def _describe(event, prog: str, args: list[str], fn: Callable | None, subcommands: tuple[str, ...]) -> str | None:
     """One line for a parse-error event, or None for tyro's own box."""
     from tyro import _errors as te
 
@@ -102,6 +102,8 @@ def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | N
         for a in args:
             if a.split("=")[0] in switches and "=" in a:
                 return f"{a.split('=')[0]} is a switch and takes no value (got {word!r})"
+        if subcommands and args and word == args[0]:  # "demos inf": the command has sub-commands
+            return f"{prog} takes no argument {word!r}; its sub-commands: {', '.join(subcommands)}"
         return f"{prog} takes no argument {word!r}"
     if isinstance(event, te.InvalidChoice):
         return f"{_name(event.argument)} {event.value!r} is not one of {', '.join(map(str, event.choices))}"
@@ -127,10 +129,13 @@ def _describe(event, prog: str, args: list[str], fn: Callable | None) -> str | N
 
 
 @contextlib.contextmanager
-def one_line_errors(prog: str, args: list[str], fn: Callable | None) -> Iterator[None]:
+def one_line_errors(prog: str, args: list[str], fn: Callable | None,
+                    subcommands: tuple[str, ...] = ()) -> Iterator[None]:
     """Within this block, a command line ``args`` of ``prog`` that tyro rejects raises
     :class:`UsageError` with one line; ``fn`` is the command's function (None while tyro is
-    still to choose it among a group's), whose flags name the nearest to a mistyped one."""
+    still to choose it among a group's), whose flags name the nearest to a mistyped one;
+    ``subcommands`` the commands under it (``demos info`` under ``demos``), named when the
+    first word is not one of them."""
     try:
         from tyro._errors import on_parse_error
     except ImportError:  # a tyro without the hook: its own box
@@ -139,7 +144,7 @@ def one_line_errors(prog: str, args: list[str], fn: Callable | None) -> Iterator
 
     def hook(event) -> None:
         try:
-            line = _describe(event, prog, args, fn)
+            line = _describe(event, prog, args, fn, subcommands)
         except Exception:  # noqa: BLE001 - an event of another shape: tyro's own box says it
             line = None
         if line is not None:
