@@ -7,7 +7,7 @@ does), a value of the wrong type, a value outside a flag's choices, a missing ar
 ``main`` prints it as ``dare-jax: error: ...`` and exits with status 2.
 
 It listens through tyro's parse-error hook (``tyro._errors.on_parse_error``, tyro 1.0.17
-and later; private to tyro, hence the exact range in ``pyproject.toml``). Any case it does
+and later; private to tyro, hence the narrow range in ``pyproject.toml``). Any case it does
 not recognise, or a tyro without the hook, keeps tyro's own box.
 """
 
@@ -48,6 +48,7 @@ def flags_of(fn: Callable) -> tuple[list[str], set[str]]:
     return flags, switches
 
 
+_NUMBER = re.compile(r"-\d+(\.\d*)?([eE][-+]?\d+)?")  # a negative value, not a flag
 _NOT_A = ((re.compile(r"invalid literal for int\(\) with base 10: ('.*')"), "a whole number"),
           (re.compile(r"could not convert string to float: ('.*')"), "a number"))
 
@@ -76,9 +77,6 @@ def _unknown_flag(args: list[str], flags: list[str]) -> str | None:
         if a.startswith("-") and a.split("=")[0] not in flags and not _NUMBER.fullmatch(a):
             return a
     return None
-
-
-_NUMBER = re.compile(r"-\d+(\.\d*)?([eE][-+]?\d+)?")
 
 
 def _describe(event, prog: str, args: list[str], fn: Callable | None, subcommands: tuple[str, ...]) -> str | None:
