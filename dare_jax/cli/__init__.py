@@ -72,9 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         if head in grouped and head not in top:  # a group: tyro picks the command (and prints the group's help)
             command = grouped[head].get(rest[0]) if rest else None
             if command is None and rest and not rest[0].startswith("-"):
-                print(f"dare-jax: error: {rest[0]!r} is not a command of dare-jax {head}; choose from "
-                      f"{', '.join(grouped[head])}", file=sys.stderr)
-                return 2
+                raise UsageError(f"{rest[0]!r} is not a command of dare-jax {head}; choose from "
+                                 f"{', '.join(grouped[head])}")
             if command is not None and not _asks_help(rest[1:]):
                 _setup(command)
             errors = (one_line_errors(f"dare-jax {head} {rest[0]}", rest[1:], command.run) if command is not None
