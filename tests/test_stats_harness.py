@@ -118,9 +118,14 @@ def test_results_name_the_weights_a_learned_planner_ran(tmp_path):
     assert recorded_options("tare", {"dare": {"votes": 3}}) == {}
 
 
+# The evaluation tests share maps, step cap and planners: one batch shape, so the rollouts the
+# first of them compiles serve the others.
+MAPS3 = "generated:3:0"
+
+
 def test_evaluate_writes_outputs(tmp_path):
     cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
-    res = evaluate(["nearest", "utility"], "generated:3:0", tmp_path, cfg, seed=0, gif=True, gif_limit=1)
+    res = evaluate(["nearest", "utility"], MAPS3, tmp_path, cfg, seed=0, gif=True, gif_limit=1)
     data = json.loads((tmp_path / "results.json").read_text())
     for name in ("nearest", "utility"):
         p = data["planners"][name]
@@ -143,22 +148,22 @@ def test_evaluate_resume_takes_the_planners_results_json_holds(tmp_path):
     """``resume``: a planner results.json holds for the same settings is taken from it (not run
     again), a new one runs, the file's other planners stay; other settings are refused."""
     cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
-    evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0)
+    evaluate(["nearest"], MAPS3, tmp_path, cfg, seed=0)
     path = tmp_path / "results.json"
     data = json.loads(path.read_text())
     data["planners"]["nearest"]["wall_s"] = -1.0  # a mark: a planner run again loses it
     path.write_text(json.dumps(data))
-    res = evaluate(["utility", "nearest"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
+    res = evaluate(["utility", "nearest"], MAPS3, tmp_path, cfg, seed=0, resume=True)
     assert res["planners"]["nearest"]["wall_s"] == -1.0 and res["planners"]["utility"]["wall_s"] > 0
     assert json.loads(path.read_text())["planners"]["nearest"]["wall_s"] == -1.0
-    res = evaluate(["utility"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
+    res = evaluate(["utility"], MAPS3, tmp_path, cfg, seed=0, resume=True)
     assert set(res["planners"]) == {"nearest", "utility"}  # nothing written is lost
-    assert evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0)["planners"]["nearest"]["wall_s"] > 0
+    assert evaluate(["nearest"], MAPS3, tmp_path, cfg, seed=0)["planners"]["nearest"]["wall_s"] > 0
     with pytest.raises(DareError, match=r"--resume: .*results.json was made with other settings \(seed\)"):
-        evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=1, resume=True)
+        evaluate(["nearest"], MAPS3, tmp_path, cfg, seed=1, resume=True)
     path.write_text("{ cut")
     with pytest.raises(DareError, match="is not a results file"):
-        evaluate(["nearest"], "generated:2:0", tmp_path, cfg, seed=0, resume=True)
+        evaluate(["nearest"], MAPS3, tmp_path, cfg, seed=0, resume=True)
 
 
 def test_gif_frames_say_what_they_show(tmp_path):
@@ -179,7 +184,7 @@ def test_gif_frames_say_what_they_show(tmp_path):
     from dare_jax.maps.sources import resolve_maps
 
     cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
-    names, free, start = resolve_maps("generated:3:0", cfg)
+    names, free, start = resolve_maps(MAPS3, cfg)
     res, traces = run_planner(get_planner("nearest", cfg), free, start, cfg, seed=0, batch=3, record=True)
     nodes = np.concatenate([[start_nodes(start[:1], cfg)[0]], traces[0][0][:, 0]])
     dist = path_distances(nodes, cfg)
