@@ -118,13 +118,14 @@ def test_results_name_the_weights_a_learned_planner_ran(tmp_path):
     assert recorded_options("tare", {"dare": {"votes": 3}}) == {}
 
 
-# The evaluation tests share maps, step cap and planners: one batch shape, so the rollouts the
-# first of them compiles serve the others.
+# The evaluation tests share one small world and map set, so the maps compile once for the file
+# (a 6-step cap cannot finish an episode).
+CFG6 = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
 MAPS3 = "generated:3:0"
 
 
 def test_evaluate_writes_outputs(tmp_path):
-    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    cfg = CFG6
     res = evaluate(["nearest", "utility"], MAPS3, tmp_path, cfg, seed=0, gif=True, gif_limit=1)
     data = json.loads((tmp_path / "results.json").read_text())
     for name in ("nearest", "utility"):
@@ -147,7 +148,7 @@ def test_evaluate_writes_outputs(tmp_path):
 def test_evaluate_resume_takes_the_planners_results_json_holds(tmp_path):
     """``resume``: a planner results.json holds for the same settings is taken from it (not run
     again), a new one runs, the file's other planners stay; other settings are refused."""
-    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    cfg = CFG6
     evaluate(["nearest"], MAPS3, tmp_path, cfg, seed=0)
     path = tmp_path / "results.json"
     data = json.loads(path.read_text())
@@ -183,7 +184,7 @@ def test_gif_frames_say_what_they_show(tmp_path):
     )
     from dare_jax.maps.sources import resolve_maps
 
-    cfg = EnvConfig(map_h=100, map_w=100, max_steps=6, max_frontiers=96)
+    cfg = CFG6
     names, free, start = resolve_maps(MAPS3, cfg)
     res, traces = run_planner(get_planner("nearest", cfg), free, start, cfg, seed=0, batch=3, record=True)
     nodes = np.concatenate([[start_nodes(start[:1], cfg)[0]], traces[0][0][:, 0]])
